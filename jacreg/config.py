@@ -1,0 +1,368 @@
+"""Experiment configuration: schema, defaults, presets and validation.
+
+A config is read from YAML, layered as ``defaults < preset < file < --set`` and
+validated by pydantic models whose fields are the documented keys. Errors come
+out as one line naming the dotted key, with a ``difflib`` suggestion for typos.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .errors import ConfigError
+
+ApplyTo = Literal["both", "reference", "matching", "none"]
+Mode = Literal["global", "local-rigid", "local-non-rigid"]
+Method = Literal["jacobian", "opencv-dis", "opencv-farneback", "simpleitk-demons"]
+
+#: The thesis's determinant threshold of 1 on a 0..255 scale, on the [0, 1] scale used here.
+THESIS_DAMPING = 1.0 / 255.0**2
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class PeronaMalikConfig(_Section):
+    iterations: int = Field(0, ge=0, le=100_000, description="Perona–Malik iterations (0 = off).")
+    conductance: float = Field(0.2, gt=0, description="Conductance K (edge threshold).")
+    dt: float = Field(0.2, gt=0, le=0.25, description="Explicit time step (stable up to 0.25).")
+    function: Literal["exponential", "rational"] = Field(
+        "exponential", description="Edge-stopping g(s): exp(-(s/K)^2) or 1/(1+(s/K)^2)."
+    )
+    conductance_scale: Literal["absolute", "relative"] = Field(
+        "absolute",
+        description="K on the [0, 1] intensity scale, or relative to the RMS gradient (ITK).",
+    )
+    apply_to: ApplyTo = Field("both", description="Which images are filtered.")
+
+
+class BlurConfig(_Section):
+    count: int = Field(32, ge=0, le=10_000, description="Passes of a 3x3 Gaussian (blur count B).")
+    apply_to: ApplyTo = Field("both", description="Which images are blurred.")
+
+
+class PreprocessConfig(_Section):
+    perona_malik: PeronaMalikConfig = Field(default_factory=PeronaMalikConfig)
+    blur: BlurConfig = Field(default_factory=BlurConfig)
+
+
+class MultiscaleConfig(_Section):
+    enabled: bool = Field(True, description="Coarse-to-fine cycles over decreasing blur counts.")
+    step: int | None = Field(None, ge=1, description="Blur decrement per cycle (None: max(1, B//8)).")
+    schedule: Literal["linear", "halving"] | list[int] = Field(
+        "linear", description="'linear' (B, B-s, ..., 0), 'halving', or an explicit list."
+    )
+
+
+class RegularizationConfig(_Section):
+    weight: float = Field(1.0, ge=0, description="lambda: weight of the neighbour term (0 = off).")
+    kind: Literal["neighbour-average", "gaussian", "spring"] = Field(
+        "neighbour-average",
+        description="Thesis 8-neighbour weighted average, Gaussian smoothing, or springs.",
+    )
+    distance: bool = Field(True, description="Use the distance weight 1/|p_n - p_k|.")
+    information: bool = Field(True, description="Use the information weight |gM_n|/|d_n|.")
+    fluid_sigma: float = Field(0.0, ge=0, description="Gaussian sigma (px) on the step field.")
+    elastic_sigma: float = Field(0.0, ge=0, description="Gaussian sigma (px) on the displacement.")
+    spring_stiffness: float = Field(
+        0.5, ge=0, le=1, description="Spring kind: pull toward the neighbours' mean offset."
+    )
+
+
+class OptimizeConfig(_Section):
+    step: float = Field(0.5, gt=0, le=10, description="RK4 step length h in pixels.")
+    damping: float = Field(
+        THESIS_DAMPING, ge=0, description="d_ref of w_d = min(|d|/d_ref, 1); 0 disables damping."
+    )
+    objective: Literal["determinant", "normalized-determinant", "ngf"] = Field(
+        "determinant",
+        description="Cost per node: det, det of edge-normalised gradients, or NGF 1 - cos^2.",
+    )
+    edge_eps: float = Field(
+        0.01, gt=0, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
+    )
+    intensity_weight: float = Field(
+        0.0, ge=0, description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
+    )
+    plateau_threshold: float = Field(
+        0.0, ge=0, description="Gradient norm below which a position neither attracts nor holds."
+    )
+    near_zero: float = Field(
+        1e-9, ge=0, description="|d| below this is the near-zero class (no sign, no crossing)."
+    )
+    fold_guard: bool = Field(True, description="Shorten steps that would flip a mesh triangle.")
+    regularization: RegularizationConfig = Field(default_factory=RegularizationConfig)
+
+
+class StopConfig(_Section):
+    patience: int = Field(10, ge=0, description="SAD rises tolerated per cycle before stopping.")
+    max_iterations: int = Field(500, ge=1, le=1_000_000, description="Iterations per cycle.")
+    tol: float = Field(1e-3, ge=0, description="Stop a cycle when mean |v| (px) falls below.")
+
+
+class OutputConfig(_Section):
+    folder: str | None = Field(None, description="Output folder (the CLI's -o wins).")
+    snapshots: int = Field(0, ge=0, description="Save the mesh every N iterations (0 = off).")
+
+
+class RunConfig(_Section):
+    """A whole experiment; see the README's config reference for every key."""
+
+    preset: Literal["thesis", "default"] | None = Field(
+        None, description="Named settings layered under the file: 'thesis' or 'default'."
+    )
+    reference: str | None = Field(None, description="Reference (fixed) image path.")
+    matching: str | None = Field(None, description="Matching (moving) image path.")
+    ground_truth: str | None = Field(None, description="Optional .npy field (H, W, 2).")
+    mode: Mode = Field("global", description="global, local-rigid or local-non-rigid.")
+    method: Method = Field("jacobian", description="jacobian or a baseline.")
+    preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
+    multiscale: MultiscaleConfig = Field(default_factory=MultiscaleConfig)
+    optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
+    stop: StopConfig = Field(default_factory=StopConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+
+#: Settings layered under a config file by ``preset:``.
+PRESETS: dict[str, dict[str, Any]] = {
+    # The thesis's chapter-5 settings: K 0.2 on the 8-bit scale, 32 blur passes with
+    # multi-scale, the 8-neighbour weighted average with both weights, no fold guard.
+    "thesis": {
+        "preprocess": {
+            "perona_malik": {"conductance": 0.2, "conductance_scale": "absolute"},
+            "blur": {"count": 32},
+        },
+        "multiscale": {"enabled": True, "schedule": "linear"},
+        "optimize": {
+            "objective": "determinant",
+            "damping": THESIS_DAMPING,
+            "plateau_threshold": 0.0,
+            "intensity_weight": 0.0,
+            "fold_guard": False,
+            "regularization": {
+                "kind": "neighbour-average",
+                "weight": 1.0,
+                "distance": True,
+                "information": True,
+                "fluid_sigma": 0.0,
+                "elastic_sigma": 0.0,
+            },
+        },
+    },
+    "default": {},
+}
+
+
+# ---------------------------------------------------------------------------
+# key checking with suggestions
+
+
+def _model_keys(model: type[BaseModel], prefix: str = "") -> list[str]:
+    """All dotted key paths of ``model`` (sections and leaves)."""
+    keys = []
+    for name, field in model.model_fields.items():
+        path = f"{prefix}{name}"
+        keys.append(path)
+        sub = field.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            keys.extend(_model_keys(sub, path + "."))
+    return keys
+
+
+def all_keys() -> list[str]:
+    """Every valid dotted key of a run config."""
+    return _model_keys(RunConfig)
+
+
+def _suggest(key: str, candidates: list[str]) -> str:
+    close = difflib.get_close_matches(key, candidates, n=1, cutoff=0.5)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def check_keys(raw: dict[str, Any], model: type[BaseModel] = RunConfig, prefix: str = "") -> None:
+    """Raise :class:`ConfigError` for the first key ``model`` does not know."""
+    for key, value in raw.items():
+        path = f"{prefix}{key}"
+        fields = model.model_fields
+        if not isinstance(key, str) or key not in fields:
+            leaf_suggestion = _suggest(str(key), list(fields))
+            if leaf_suggestion:
+                close = difflib.get_close_matches(str(key), list(fields), n=1, cutoff=0.5)[0]
+                leaf_suggestion = f" (did you mean '{prefix}{close}'?)"
+            else:
+                leaf_suggestion = _suggest(path, all_keys())
+            raise ConfigError(f"unknown config key '{path}'{leaf_suggestion}")
+        sub = fields[key].annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key '{path}' must be a mapping of keys, got {value!r}")
+            check_keys(value, sub, path + ".")
+
+
+# ---------------------------------------------------------------------------
+# layering
+
+
+def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """Return ``base`` updated recursively by ``top`` (neither is modified)."""
+    merged = copy.deepcopy(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """Split ``key.path=value``; the value is parsed as YAML (``1e-3``, ``true``, ``[1, 2]``)."""
+    if "=" not in item:
+        raise ConfigError(f"--set expects key.path=value, got '{item}'")
+    key, _, text = item.partition("=")
+    key = key.strip()
+    try:
+        value = yaml.safe_load(text) if text.strip() else None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {key}: cannot parse value '{text}': {exc}") from None
+    return key, value
+
+
+def set_path(raw: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
+    """Return a copy of ``raw`` with ``dotted`` set to ``value`` (the key must exist)."""
+    if dotted not in all_keys():
+        raise ConfigError(f"unknown config key '{dotted}'{_suggest(dotted, all_keys())}")
+    out = copy.deepcopy(raw)
+    node = out
+    parts = dotted.split(".")
+    for part in parts[:-1]:
+        child = node.get(part)
+        if not isinstance(child, dict):
+            child = {}
+            node[part] = child
+        node = child
+    node[parts[-1]] = value
+    return out
+
+
+def _format_validation_error(exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    path = ".".join(str(p) for p in err["loc"] if not isinstance(p, int) or True)
+    value = err.get("input")
+    shown = "" if isinstance(value, dict) else f" (got {value!r})"
+    return f"config key '{path}': {err['msg']}{shown}"
+
+
+def resolve(
+    raw: dict[str, Any] | None = None,
+    overrides: list[str] | dict[str, Any] | None = None,
+    base_dir: Path | None = None,
+) -> RunConfig:
+    """Build a validated :class:`RunConfig` from a raw mapping.
+
+    Parameters
+    ----------
+    raw : dict, optional
+        The mapping read from a config file (may be empty).
+    overrides : list of str or dict, optional
+        ``key.path=value`` strings (as given to ``--set``) or a ``{dotted: value}`` mapping.
+    base_dir : Path, optional
+        Folder relative image paths are resolved against (the config file's folder).
+
+    Returns
+    -------
+    RunConfig
+        The resolved config, defaults and preset filled in, paths absolute.
+    """
+    raw = copy.deepcopy(raw or {})
+    if not isinstance(raw, dict):
+        raise ConfigError("the config's top level must be a mapping of keys")
+    items = overrides.items() if isinstance(overrides, dict) else map(parse_override, overrides or [])
+    for key, value in items:
+        raw = set_path(raw, key, value)
+    check_keys(raw)
+    preset = raw.get("preset")
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ConfigError(
+                f"config key 'preset': unknown preset {preset!r}{_suggest(str(preset), list(PRESETS))}"
+                f"; choose one of {', '.join(PRESETS)}"
+            )
+        raw = deep_merge(PRESETS[preset], raw)
+    try:
+        config = RunConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(exc)) from None
+    if base_dir is not None:
+        for key in ("reference", "matching", "ground_truth"):
+            value = getattr(config, key)
+            if value is not None and not Path(value).is_absolute():
+                setattr(config, key, str((base_dir / value).resolve()))
+    return config
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML mapping, with one-line errors for missing or malformed files."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"{path}: malformed YAML{where}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc}") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of keys")
+    return data
+
+
+def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConfig:
+    """Read, layer and validate the config at ``path``; image paths become absolute."""
+    path = Path(path)
+    return resolve(load_yaml(path), overrides, base_dir=path.parent.resolve())
+
+
+def to_dict(config: RunConfig) -> dict[str, Any]:
+    """The config as plain Python data, suitable for YAML."""
+    return config.model_dump(mode="json")
+
+
+def dump_yaml(config: RunConfig) -> str:
+    """The resolved config as YAML text (every key, defaults filled in)."""
+    return yaml.safe_dump(to_dict(config), sort_keys=False)
+
+
+def blur_schedule(config: RunConfig) -> list[int]:
+    """Blur counts of the successive cycles (METHOD section 6).
+
+    Without multi-scale one cycle at ``B``; with it ``B, B - s, ..., 0`` for
+    ``schedule: linear`` (``s`` = ``multiscale.step`` or ``max(1, B // 8)``),
+    ``B, B // 2, ..., 1, 0`` for ``halving``, or the explicit list.
+    """
+    top = config.preprocess.blur.count
+    ms = config.multiscale
+    if not ms.enabled:
+        return [top]
+    if isinstance(ms.schedule, list):
+        if any(b < 0 for b in ms.schedule) or not ms.schedule:
+            raise ConfigError("config key 'multiscale.schedule': blur counts must be >= 0")
+        return list(ms.schedule)
+    if ms.schedule == "halving":
+        counts = [top]
+        while counts[-1] > 0:
+            counts.append(counts[-1] // 2)
+        return counts
+    step = ms.step or max(1, top // 8)
+    counts = list(range(top, 0, -step))
+    return counts + [0]

@@ -1,0 +1,168 @@
+"""The Jacobian (determinant) field and the per-node cost it defines (METHOD section 2).
+
+For node ``k`` at position ``p`` the thesis's cost is ``|d_k(p)|`` with
+
+    d_k(p) = R_x(p) * gM_k,y - R_y(p) * gM_k,x
+
+where ``∇R(p)`` is bilinearly interpolated and ``gM_k = ∇M(x_k)`` is read once
+per cycle at the node's original pixel. The same machinery evaluates the two
+alternatives of METHOD section 9: the determinant of edge-normalised gradients
+and the normalised-gradient-field cost ``1 - cos_eps^2``.
+
+Gradients are central differences (``numpy.gradient``) in per-pixel units; the
+derivatives of the reference's gradient field are central differences of it.
+Interpolation is ``cv2.remap`` (bilinear, border replicated), which quantises
+sub-pixel weights to 1/32 px.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .config import OptimizeConfig
+
+#: Objectives that are a (signed) determinant; their nullset decomposes the image.
+DETERMINANT_OBJECTIVES = ("determinant", "normalized-determinant")
+
+
+def image_gradient(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Central-difference gradient ``(I_x, I_y)`` in intensity per pixel (one-sided at borders)."""
+    grad_y, grad_x = np.gradient(np.asarray(image, dtype=np.float64))
+    return grad_x, grad_y
+
+
+def edge_normalize(
+    grad_x: np.ndarray, grad_y: np.ndarray, eps: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Edge-normalised gradient ``g / sqrt(|g|^2 + eps^2)`` (length < 1, ~0 on plateaus)."""
+    norm = np.sqrt(grad_x * grad_x + grad_y * grad_y + eps * eps)
+    return grad_x / norm, grad_y / norm
+
+
+def determinant_map(
+    ref_grad: tuple[np.ndarray, np.ndarray], mat_grad: tuple[np.ndarray, np.ndarray]
+) -> np.ndarray:
+    """Jacobian distribution ``d(x) = R_x M_y - R_y M_x`` on the pixel grid."""
+    return ref_grad[0] * mat_grad[1] - ref_grad[1] * mat_grad[0]
+
+
+@dataclass(frozen=True)
+class ReferenceFields:
+    """Reference-side fields of one cycle, stacked for one ``cv2.remap`` each.
+
+    ``jet`` holds ``(G_x, G_y, dG_x/dx, dG_x/dy, dG_y/dx, dG_y/dy)`` where ``G``
+    is the objective's reference gradient (raw or edge-normalised); ``plain``
+    holds ``(R, R_x, R_y, |∇R|)`` for the intensity term and plateau handling.
+    """
+
+    jet: np.ndarray  # (H, W, 6) float32
+    plain: np.ndarray  # (H, W, 4) float32
+
+
+@dataclass(frozen=True)
+class NodeFeatures:
+    """Matching-side data of every node, read at its original pixel."""
+
+    m_x: np.ndarray  # objective's matching gradient, x component (H, W) float32
+    m_y: np.ndarray
+    value: np.ndarray  # preprocessed matching intensity M(x_k)
+    grad_norm: np.ndarray  # |∇M(x_k)| of the raw gradient (information weight)
+
+
+@dataclass
+class Evaluation:
+    """The objective at the nodes' current positions."""
+
+    det: np.ndarray  # signed determinant d_k(p_k) (of the objective's gradients)
+    cost: np.ndarray  # per-node cost (|d| for the determinant objectives)
+    direction: np.ndarray  # (H, W, 2) unit descent direction, 0 where undefined
+    free: np.ndarray | None  # bool (H, W): nodes exempt from own motion (plateaus), or None
+
+
+def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> ReferenceFields:
+    """Precompute the reference fields the objective samples at sub-pixel positions."""
+    ref_x, ref_y = image_gradient(reference)
+    if config.objective == "determinant":
+        g_x, g_y = ref_x, ref_y
+    else:
+        g_x, g_y = edge_normalize(ref_x, ref_y, config.edge_eps)
+    gxy, gxx = np.gradient(g_x)
+    gyy, gyx = np.gradient(g_y)
+    jet = np.stack([g_x, g_y, gxx, gxy, gyx, gyy], axis=-1).astype(np.float32)
+    plain = np.stack([reference, ref_x, ref_y, np.hypot(ref_x, ref_y)], axis=-1)
+    return ReferenceFields(jet=jet, plain=plain.astype(np.float32))
+
+
+def node_features(matching: np.ndarray, config: OptimizeConfig) -> NodeFeatures:
+    """Read every node's matching gradient (and intensity) at its original pixel."""
+    mat_x, mat_y = image_gradient(matching)
+    if config.objective == "determinant":
+        m_x, m_y = mat_x, mat_y
+    else:
+        m_x, m_y = edge_normalize(mat_x, mat_y, config.edge_eps)
+    return NodeFeatures(
+        m_x=m_x.astype(np.float32),
+        m_y=m_y.astype(np.float32),
+        value=np.asarray(matching, dtype=np.float32),
+        grad_norm=np.hypot(mat_x, mat_y).astype(np.float32),
+    )
+
+
+def sample(fields: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a ``(H, W, C)`` field at ``(H, W, 2)`` positions (x, y)."""
+    return cv2.remap(
+        fields,
+        positions[..., 0],
+        positions[..., 1],
+        interpolation=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+
+
+def evaluate(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    positions: np.ndarray,
+    config: OptimizeConfig,
+) -> Evaluation:
+    """Cost, signed determinant and unit descent direction of every node at ``positions``.
+
+    The descent direction is ``-∇_p c / |∇_p c|`` (zero where the gradient is ~0),
+    so that the RK4 step length ``h`` is a length in pixels (METHOD section 3).
+    """
+    jet = sample(fields.jet, positions)
+    g_x, g_y, gxx, gxy, gyx, gyy = (jet[..., i] for i in range(6))
+    m_x, m_y = nodes.m_x, nodes.m_y
+    det = g_x * m_y - g_y * m_x
+    if config.objective in DETERMINANT_OBJECTIVES:
+        sign = np.sign(det)
+        cost = np.abs(det)
+        grad_x = sign * (gxx * m_y - gyx * m_x)
+        grad_y = sign * (gxy * m_y - gyy * m_x)
+    else:  # ngf: 1 - (G . m)^2, G and m edge-normalised
+        dot = g_x * m_x + g_y * m_y
+        cost = 1.0 - dot * dot
+        grad_x = -2.0 * dot * (gxx * m_x + gyx * m_y)
+        grad_y = -2.0 * dot * (gxy * m_x + gyy * m_y)
+    free = None
+    if config.intensity_weight > 0 or config.plateau_threshold > 0:
+        plain = sample(fields.plain, positions)
+        if config.intensity_weight > 0:
+            residual = plain[..., 0] - nodes.value
+            cost = cost + config.intensity_weight * residual * residual
+            grad_x = grad_x + 2.0 * config.intensity_weight * residual * plain[..., 1]
+            grad_y = grad_y + 2.0 * config.intensity_weight * residual * plain[..., 2]
+        if config.plateau_threshold > 0:
+            free = (plain[..., 3] < config.plateau_threshold) | (
+                nodes.grad_norm < config.plateau_threshold
+            )
+    norm = np.sqrt(grad_x * grad_x + grad_y * grad_y)
+    tiny = np.float32(1e-12)
+    scale = np.where(norm > tiny, -1.0 / np.maximum(norm, tiny), 0.0).astype(np.float32)
+    direction = np.stack([grad_x * scale, grad_y * scale], axis=-1)
+    if free is not None:
+        direction[free] = 0.0
+    return Evaluation(det=det, cost=cost, direction=direction, free=free)

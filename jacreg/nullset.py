@@ -1,0 +1,122 @@
+"""Decomposition of the mesh along the Jacobian nullset (METHOD section 4).
+
+Nodes fall into three sign classes of their determinant: negative (-1),
+positive (+1) and near zero (0, ``|d| <= near_zero``). A mesh connection whose
+two nodes have strictly opposite signs is crossed by the nullset; its boundary
+node sits at the linear zero crossing between the two positions. Near-zero
+nodes never create crossings, so noise around ``d = 0`` does not shatter the
+decomposition.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+#: The 8-neighbourhood as (dy, dx); the first four are the "forward" half.
+OFFSETS: tuple[tuple[int, int], ...] = (
+    (0, 1), (1, 0), (1, 1), (1, -1),
+    (0, -1), (-1, 0), (-1, -1), (-1, 1),
+)
+FORWARD = OFFSETS[:4]
+
+_EIGHT = np.ones((3, 3), dtype=bool)
+
+
+def shifted(array: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """``out[i, j] = array[i + dy, j + dx]``, edge-replicated outside (mask with :func:`inside`)."""
+    h, w = array.shape[:2]
+    pad = [(1, 1), (1, 1)] + [(0, 0)] * (array.ndim - 2)
+    padded = np.pad(array, pad, mode="edge")
+    return padded[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
+
+
+def inside(shape: tuple[int, int], dy: int, dx: int) -> np.ndarray:
+    """Bool mask of nodes whose neighbour at offset ``(dy, dx)`` exists."""
+    h, w = shape
+    rows = (np.arange(h) + dy >= 0) & (np.arange(h) + dy < h)
+    cols = (np.arange(w) + dx >= 0) & (np.arange(w) + dx < w)
+    return rows[:, None] & cols[None, :]
+
+
+def sign_classes(det: np.ndarray, near_zero: float) -> np.ndarray:
+    """Sign class per node: -1, +1, or 0 where ``|d| <= near_zero``."""
+    classes = np.sign(det).astype(np.int8)
+    classes[np.abs(det) <= near_zero] = 0
+    return classes
+
+
+@dataclass(frozen=True)
+class Decomposition:
+    """What the regularization needs to decouple regions.
+
+    ``det`` and ``positions`` are the determinants and node positions the
+    crossings were computed from: frozen at the cycle start in local-rigid mode,
+    the current ones in local-non-rigid mode.
+    """
+
+    classes: np.ndarray  # int8 (H, W)
+    det: np.ndarray  # (H, W)
+    positions: np.ndarray  # (H, W, 2)
+
+
+def decompose(det: np.ndarray, positions: np.ndarray, near_zero: float) -> Decomposition:
+    """Freeze the sign classes and the data the crossing points are computed from."""
+    return Decomposition(sign_classes(det, near_zero), det.copy(), positions.copy())
+
+
+def crossing_fraction(det_k: np.ndarray, det_n: np.ndarray) -> np.ndarray:
+    """Linear zero crossing ``t = |d_k| / (|d_k| + |d_n|)`` along ``k -> n``."""
+    abs_k = np.abs(det_k)
+    total = abs_k + np.abs(det_n)
+    return np.divide(abs_k, total, out=np.zeros_like(total), where=total > 0)
+
+
+def crossing_points(decomposition: Decomposition) -> np.ndarray:
+    """All boundary nodes, shape ``(N, 2)`` as (x, y), one per crossed connection.
+
+    Each undirected connection is visited once (the forward half of the
+    8-neighbourhood), all connections of a direction at once.
+    """
+    classes, det, pos = decomposition.classes, decomposition.det, decomposition.positions
+    points = []
+    for dy, dx in FORWARD:
+        crossed = inside(classes.shape, dy, dx) & (
+            classes.astype(np.int16) * shifted(classes, dy, dx) < 0
+        )
+        t = crossing_fraction(det[crossed], shifted(det, dy, dx)[crossed])[:, None]
+        p_k = pos[crossed]
+        points.append(p_k + t * (shifted(pos, dy, dx)[crossed] - p_k))
+    return np.concatenate(points, axis=0) if points else np.empty((0, 2))
+
+
+def count_crossings(classes: np.ndarray) -> int:
+    """Number of mesh connections whose nodes have strictly opposite signs."""
+    total = 0
+    for dy, dx in FORWARD:
+        crossed = inside(classes.shape, dy, dx) & (
+            classes.astype(np.int16) * shifted(classes, dy, dx) < 0
+        )
+        total += int(np.count_nonzero(crossed))
+    return total
+
+
+def label_regions(classes: np.ndarray) -> tuple[np.ndarray, int]:
+    """Connected components of same-class nodes along the mesh's 8-connections.
+
+    Returns
+    -------
+    labels : ndarray of int32, shape (H, W)
+        Region id per node, 1..count (each class labelled separately, ids disjoint).
+    count : int
+        Number of regions over all three classes.
+    """
+    labels = np.zeros(classes.shape, dtype=np.int32)
+    count = 0
+    for value in (-1, 0, 1):
+        lab, n = ndimage.label(classes == value, structure=_EIGHT)
+        labels[lab > 0] = lab[lab > 0] + count
+        count += n
+    return labels, count

@@ -1,0 +1,409 @@
+"""One optimization cycle at a fixed blur count (METHOD sections 3 and 5).
+
+All functions work on whole ``(H, W)`` / ``(H, W, 2)`` arrays: there is no
+Python loop over nodes, only over the eight neighbour directions.
+
+    p_k(t+1) = p_k(t) + v_k(t)
+    v_k(t)   = g_k(t) + lambda * r_k(t)
+    g_k(t)   = w_d * h * RK4_k(p_k(t))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from .config import OptimizeConfig, StopConfig
+from .jacobian import Evaluation, NodeFeatures, ReferenceFields, evaluate
+from .nullset import (
+    OFFSETS,
+    Decomposition,
+    count_crossings,
+    crossing_fraction,
+    decompose,
+    inside,
+    label_regions,
+    shifted,
+    sign_classes,
+)
+
+DIST_EPS = 1e-3  # px: floor of |p_n - p_k| in the distance weight
+FOLD_HALVINGS = 4  # fold guard: halve an offending step this often, then zero it
+
+
+def identity_positions(shape: tuple[int, int]) -> np.ndarray:
+    """Node positions of the undeformed mesh, ``(H, W, 2)`` float32 as (x, y)."""
+    grid_y, grid_x = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float32)
+    return np.stack([grid_x, grid_y], axis=-1)
+
+
+def damping_weight(cost: np.ndarray, d_ref: float) -> np.ndarray:
+    """Determinant damping ``w_d = min(|d| / d_ref, 1)`` (1 everywhere when ``d_ref = 0``)."""
+    if d_ref <= 0:
+        return np.ones_like(cost)
+    return np.minimum(cost / np.float32(d_ref), np.float32(1.0))
+
+
+def gradient_step(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    positions: np.ndarray,
+    current: Evaluation,
+    config: OptimizeConfig,
+) -> np.ndarray:
+    """Each node's own step ``g = w_d * h * RK4(p)`` of the unit descent field.
+
+    One classical Runge–Kutta-4 step of the normalised direction field, so that
+    ``h`` is a length in pixels; ``current`` is the evaluation at ``positions``
+    (the RK4 stage ``k1``), passed in because the caller has it already.
+    """
+    h = np.float32(config.step)
+    k1 = current.direction
+    k2 = evaluate(fields, nodes, positions + (h / 2) * k1, config).direction
+    k3 = evaluate(fields, nodes, positions + (h / 2) * k2, config).direction
+    k4 = evaluate(fields, nodes, positions + h * k3, config).direction
+    rk4 = (k1 + 2 * k2 + 2 * k3 + k4) / np.float32(6.0)
+    weight = damping_weight(current.cost, config.damping)
+    if current.free is not None:
+        weight = np.where(current.free, np.float32(0.0), weight)
+    return (weight * h)[..., None] * rk4
+
+
+def _coupling(
+    classes: np.ndarray | None, dy: int, dx: int, valid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Which nodes are coupled to their neighbour at (dy, dx), and which see a boundary.
+
+    Returns ``coupled`` (same class), ``crossed`` (opposite signs: boundary node at
+    the zero crossing) and ``edge_of_zero`` (a signed node next to a near-zero one:
+    the boundary node sits on the near-zero node itself).
+    """
+    if classes is None:
+        return valid, None, None
+    neighbour = shifted(classes, dy, dx)
+    coupled = valid & (classes == neighbour)
+    crossed = valid & (classes.astype(np.int16) * neighbour < 0)
+    edge_of_zero = valid & (neighbour == 0) & (classes != 0)
+    return coupled, crossed, edge_of_zero
+
+
+def neighbour_term(
+    step: np.ndarray,
+    positions: np.ndarray,
+    current: Evaluation,
+    nodes: NodeFeatures,
+    config: OptimizeConfig,
+    decomposition: Decomposition | None,
+) -> np.ndarray:
+    """Regularization ``r_k`` over the 8 neighbours (METHOD sections 3 and 4).
+
+    ``neighbour-average``: ``r_k = sum w_n g_n / sum w_n`` with
+    ``w_n = w_dist + w_info``; ``spring``: ``r_k`` pulls the node's displacement
+    toward the mean displacement of its coupled neighbours. In the local modes
+    a neighbour across the nullset is replaced by its boundary node (weight
+    ``w_dist`` to the crossing, zero velocity), so regions do not interact.
+    """
+    reg = config.regularization
+    shape = step.shape[:2]
+    classes = decomposition.classes if decomposition is not None else None
+    numerator = np.zeros_like(step)
+    denominator = np.zeros(shape, dtype=np.float32)
+    if reg.kind == "spring":
+        displacement = positions - _grid_like(positions)
+    else:
+        info = nodes.grad_norm / np.maximum(current.cost, np.float32(max(config.damping, 1e-12)))
+        if current.free is not None:
+            info = np.where(current.free, np.float32(0.0), info)
+    for dy, dx in OFFSETS:
+        valid = inside(shape, dy, dx)
+        coupled, crossed, edge_of_zero = _coupling(classes, dy, dx, valid)
+        pos_n = shifted(positions, dy, dx)
+        if reg.kind == "spring":
+            weight = coupled.astype(np.float32)
+            numerator += weight[..., None] * shifted(displacement, dy, dx)
+            denominator += weight
+            continue
+        weight = np.zeros(shape, dtype=np.float32)
+        if reg.distance:
+            gap = np.linalg.norm(pos_n - positions, axis=-1)
+            weight += 1.0 / np.maximum(gap, np.float32(DIST_EPS))
+        if reg.information:
+            weight += shifted(info, dy, dx)
+        weight = np.where(coupled, weight, np.float32(0.0))
+        numerator += weight[..., None] * shifted(step, dy, dx)
+        denominator += weight
+        if decomposition is not None:
+            denominator += _boundary_weight(decomposition, positions, dy, dx, crossed, edge_of_zero)
+    if reg.kind == "spring":
+        mean = np.divide(numerator, denominator[..., None], out=np.zeros_like(numerator),
+                         where=denominator[..., None] > 0)
+        term = np.float32(reg.spring_stiffness) * (mean - displacement)
+        return np.where((denominator > 0)[..., None], term, np.float32(0.0))
+    return np.divide(numerator, denominator[..., None], out=np.zeros_like(numerator),
+                     where=denominator[..., None] > 0)
+
+
+def _boundary_weight(
+    decomposition: Decomposition,
+    positions: np.ndarray,
+    dy: int,
+    dx: int,
+    crossed: np.ndarray,
+    edge_of_zero: np.ndarray,
+) -> np.ndarray:
+    """Distance weight of the boundary nodes between each node and its (dy, dx) neighbour."""
+    frozen = decomposition.positions
+    t = crossing_fraction(decomposition.det, shifted(decomposition.det, dy, dx))
+    t = np.where(edge_of_zero, np.float32(1.0), t).astype(np.float32)
+    boundary = frozen + t[..., None] * (shifted(frozen, dy, dx) - frozen)
+    gap = np.linalg.norm(boundary - positions, axis=-1)
+    weight = 1.0 / np.maximum(gap, np.float32(DIST_EPS))
+    return np.where(crossed | edge_of_zero, weight, np.float32(0.0)).astype(np.float32)
+
+
+def _grid_like(positions: np.ndarray) -> np.ndarray:
+    return identity_positions(positions.shape[:2])
+
+
+def smooth_field(vectors: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing of a ``(H, W, 2)`` field, each component, border replicated."""
+    if sigma <= 0:
+        return vectors
+    return ndimage.gaussian_filter(vectors, sigma=(sigma, sigma, 0), mode="nearest")
+
+
+def triangle_areas(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed areas (x2) of the mesh's two triangles per grid cell, each ``(H-1, W-1)``.
+
+    Cell corners a=(i, j), b=(i, j+1), c=(i+1, j+1), e=(i+1, j); triangles
+    (a, b, c) and (a, c, e). Both are positive for the undeformed mesh.
+    """
+    a = positions[:-1, :-1]
+    b = positions[:-1, 1:]
+    c = positions[1:, 1:]
+    e = positions[1:, :-1]
+
+    def cross(u, v, w):
+        return (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1]) - (v[..., 1] - u[..., 1]) * (
+            w[..., 0] - u[..., 0]
+        )
+
+    return cross(a, b, c), cross(a, c, e)
+
+
+def _nodes_of(upper: np.ndarray, lower: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Nodes that are a corner of a flagged triangle (upper: a, b, c; lower: a, c, e)."""
+    nodes = np.zeros(shape, dtype=bool)
+    either = upper | lower
+    nodes[:-1, :-1] |= either
+    nodes[1:, 1:] |= either
+    nodes[:-1, 1:] |= upper
+    nodes[1:, :-1] |= lower
+    return nodes
+
+
+def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    """Shorten the steps that would flip a mesh triangle (METHOD section 3).
+
+    A node at a corner of a triangle that the step would flip has its step
+    halved, up to four times, then set to zero; only triangles positive before
+    the step count, so a mesh that is folded already cannot stall the loop.
+    """
+    before_upper, before_lower = triangle_areas(positions)
+    ok_upper, ok_lower = before_upper > 0, before_lower > 0
+    velocity = velocity.copy()
+    shape = positions.shape[:2]
+    attempt = 0
+    while True:
+        upper, lower = triangle_areas(positions + velocity)
+        offenders = _nodes_of(ok_upper & (upper <= 0), ok_lower & (lower <= 0), shape)
+        if not offenders.any():
+            return velocity
+        factor = np.float32(0.5) if attempt < FOLD_HALVINGS else np.float32(0.0)
+        velocity[offenders] *= factor
+        attempt += 1
+
+
+def fold_fraction(positions: np.ndarray) -> float:
+    """Share of mesh triangles whose orientation is flipped (area <= 0)."""
+    upper, lower = triangle_areas(positions)
+    return float((np.count_nonzero(upper <= 0) + np.count_nonzero(lower <= 0)) / (2 * upper.size))
+
+
+# ---------------------------------------------------------------------------
+# the cycle loop
+
+
+@dataclass
+class IterationRecord:
+    """Logged figures of one iteration (one row of ``sad.csv``)."""
+
+    iteration: int
+    sad: float
+    md: float
+    mad: float
+    cost: float
+    mean_step: float
+    regions: int
+    crossings: int
+
+
+@dataclass
+class CycleResult:
+    """What one cycle at a fixed blur count produced."""
+
+    positions: np.ndarray
+    records: list[IterationRecord]
+    stop_reason: str
+    det_initial: np.ndarray
+    det_final: np.ndarray
+    decomposition_initial: Decomposition
+    decomposition_final: Decomposition
+    snapshots: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    optimize_time_s: float = 0.0
+
+    @property
+    def iterations(self) -> int:
+        """Iterations carried out (the row at iteration 0 is the starting state)."""
+        return self.records[-1].iteration if self.records else 0
+
+
+class SadOscillation:
+    """The thesis's "confidential check" (METHOD section 5).
+
+    Counts iterations whose total cost rises above the previous iteration's and
+    reports a stop once the count exceeds ``patience``.
+    """
+
+    def __init__(self, stop: StopConfig, initial_cost: float) -> None:
+        self.stop = stop
+        self.previous = initial_cost
+        self.rises = 0
+
+    def update(self, iteration: int, cost: float, mean_step: float) -> str | None:
+        """Feed one iteration; return the stop reason, or None to go on."""
+        if cost > self.previous:
+            self.rises += 1
+        self.previous = cost
+        if self.rises > self.stop.patience:
+            return "sad-oscillation"
+        if mean_step < self.stop.tol:
+            return "converged"
+        if iteration >= self.stop.max_iterations:
+            return "max-iterations"
+        return None
+
+
+def _record(iteration: int, ev: Evaluation, mean_step: float, classes: np.ndarray,
+            count_regions: bool) -> IterationRecord:
+    regions = label_regions(classes)[1] if count_regions else 0
+    abs_det = np.abs(ev.det)
+    return IterationRecord(
+        iteration=iteration,
+        sad=float(abs_det.sum(dtype=np.float64)),
+        md=float(np.median(ev.det)),
+        mad=float(np.median(abs_det)),
+        cost=float(ev.cost.sum(dtype=np.float64)),
+        mean_step=mean_step,
+        regions=regions,
+        crossings=count_crossings(classes),
+    )
+
+
+def run_cycle(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    positions: np.ndarray,
+    config: OptimizeConfig,
+    stop: StopConfig,
+    mode: str = "global",
+    *,
+    snapshot_every: int = 0,
+    on_iteration: Callable[[IterationRecord], None] | None = None,
+    count_regions: bool = True,
+) -> CycleResult:
+    """Move the nodes until the stopping rule fires (one multi-scale cycle).
+
+    Parameters
+    ----------
+    fields, nodes :
+        The preprocessed reference's fields and the nodes' matching features.
+    positions : ndarray, shape (H, W, 2)
+        Start positions (x, y); velocity starts at zero.
+    config, stop :
+        The ``optimize`` and ``stop`` config sections.
+    mode : {'global', 'local-rigid', 'local-non-rigid'}
+        Regularization over the whole mesh, or decoupled along the nullset
+        (frozen at the cycle start, or recomputed every iteration).
+    snapshot_every : int
+        Keep a copy of the positions every N iterations (0: none).
+    on_iteration : callable, optional
+        Called with each :class:`IterationRecord` (progress bars, logging).
+
+    Returns
+    -------
+    CycleResult
+    """
+    import time
+
+    reg = config.regularization
+    grid = identity_positions(positions.shape[:2])
+    positions = positions.astype(np.float32, copy=True)
+    current = evaluate(fields, nodes, positions, config)
+    decomposition = decompose(current.det, positions, config.near_zero)
+    first = decomposition
+    local = mode != "global"
+    records = [_record(0, current, 0.0, decomposition.classes, count_regions)]
+    snapshots = [(0, positions.copy())] if snapshot_every else []
+    rule = SadOscillation(stop, records[0].cost)
+    det_initial = current.det.copy()
+    started = time.perf_counter()
+    iteration = 0
+    reason = "max-iterations"
+    while True:
+        iteration += 1
+        if mode == "local-non-rigid" and iteration > 1:
+            decomposition = decompose(current.det, positions, config.near_zero)
+        step = gradient_step(fields, nodes, positions, current, config)
+        velocity = step
+        if reg.weight > 0 and reg.kind != "gaussian":
+            term = neighbour_term(step, positions, current, nodes, config,
+                                  decomposition if local else None)
+            velocity = step + np.float32(reg.weight) * term
+        velocity = smooth_field(velocity, reg.fluid_sigma)
+        if reg.elastic_sigma > 0:
+            target = grid + smooth_field(positions + velocity - grid, reg.elastic_sigma)
+            velocity = target - positions
+        if config.fold_guard:
+            velocity = fold_guard(positions, velocity)
+        positions = positions + velocity
+        current = evaluate(fields, nodes, positions, config)
+        mean_step = float(np.mean(np.linalg.norm(velocity, axis=-1)))
+        classes = (sign_classes(current.det, config.near_zero)
+                   if mode != "local-rigid" else decomposition.classes)
+        record = _record(iteration, current, mean_step, classes, count_regions)
+        records.append(record)
+        if on_iteration is not None:
+            on_iteration(record)
+        if snapshot_every and iteration % snapshot_every == 0:
+            snapshots.append((iteration, positions.copy()))
+        verdict = rule.update(iteration, record.cost, mean_step)
+        if verdict is not None:
+            reason = verdict
+            break
+    elapsed = time.perf_counter() - started
+    final = decompose(current.det, positions, config.near_zero)
+    return CycleResult(
+        positions=positions,
+        records=records,
+        stop_reason=reason,
+        det_initial=det_initial,
+        det_final=current.det.copy(),
+        decomposition_initial=first,
+        decomposition_final=final if mode != "local-rigid" else decomposition,
+        snapshots=snapshots,
+        optimize_time_s=elapsed,
+    )

@@ -1,0 +1,297 @@
+"""The multi-scale driver (METHOD section 6) and the Python entry point :func:`register`.
+
+The driver knows nothing of the optimizer's insides: it preprocesses the pair
+for each blur count of the schedule, hands the cycle solver the fields and the
+previous cycle's node positions, and collects what comes back.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .config import RunConfig, blur_schedule, resolve
+from .io import check_pair
+from .jacobian import evaluate, node_features, reference_fields
+from .metrics import (
+    endpoint_error,
+    map_jacobian_min,
+    mse,
+    mutual_information,
+    ncc,
+)
+from .nullset import Decomposition
+from .optimize import CycleResult, IterationRecord, fold_fraction, identity_positions, run_cycle
+from .preprocess import blur_pair, diffuse_pair
+from .render import Rendering, render
+
+CycleSolver = Callable[..., CycleResult]
+
+
+@dataclass
+class CycleSummary:
+    """One cycle of the schedule, as reported in ``metrics.json``."""
+
+    blur: int
+    iterations: int
+    stop_reason: str
+    optimize_time_s: float
+
+
+@dataclass
+class RegistrationResult:
+    """Everything a run produced; the CLI's writers and the Python API share it.
+
+    Attributes
+    ----------
+    original, final : ndarray, shape (H, W, 2)
+        Node positions (x, y) before and after the run.
+    cycle_positions : list of ndarray
+        Node positions at the end of each cycle.
+    history : list of dict
+        One row per iteration (the columns of ``sad.csv``).
+    rendering : Rendering
+        ``warped`` image, dense ``field`` and ``covered`` mask in the reference frame.
+    metrics : dict
+        The contents of ``metrics.json``.
+    """
+
+    config: RunConfig
+    reference: np.ndarray
+    matching: np.ndarray
+    reference_pre: np.ndarray
+    matching_pre: np.ndarray
+    original: np.ndarray
+    final: np.ndarray
+    cycle_positions: list[np.ndarray]
+    cycles: list[CycleSummary]
+    history: list[dict[str, Any]]
+    rendering: Rendering
+    det_initial: np.ndarray
+    det_final: np.ndarray
+    decompositions: list[tuple[Decomposition, Decomposition]]
+    snapshots: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def warped(self) -> np.ndarray:
+        """The matching image carried into the reference frame by the final mesh."""
+        return self.rendering.warped
+
+    @property
+    def field(self) -> np.ndarray:
+        """Dense displacement (dx, dy) in the reference frame, for ``cv2.remap``."""
+        return self.rendering.field
+
+
+def _progress_bar(enabled: bool, cycles: int):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=cycles, desc="jacreg", unit="cycle", leave=False, dynamic_ncols=True)
+
+
+def run_schedule(
+    reference: np.ndarray,
+    matching: np.ndarray,
+    config: RunConfig,
+    *,
+    solver: CycleSolver = run_cycle,
+    progress: bool = False,
+) -> tuple[list[CycleResult], list[int], tuple[np.ndarray, np.ndarray], Any]:
+    """Run the cycles of the blur schedule, each from the previous cycle's positions.
+
+    Returns the cycle results, the blur counts, the last cycle's preprocessed
+    pair, and the last cycle's (fields, nodes) for the final SAD figures.
+    """
+    schedule = blur_schedule(config)
+    diffused = diffuse_pair(reference, matching, config.preprocess)
+    positions = identity_positions(reference.shape)
+    results: list[CycleResult] = []
+    bar = _progress_bar(progress, len(schedule))
+    last = None
+    pre = (reference, matching)
+    try:
+        for index, blur in enumerate(schedule):
+            pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
+            fields = reference_fields(pre[0], config.optimize)
+            nodes = node_features(pre[1], config.optimize)
+            if bar is not None:
+                bar.set_description(f"cycle {index + 1}/{len(schedule)} blur {blur}")
+
+            def tick(record: IterationRecord) -> None:
+                if bar is not None and record.iteration % 10 == 0:
+                    bar.set_postfix(it=record.iteration, sad=f"{record.sad:.3g}", refresh=False)
+                    bar.refresh()
+
+            cycle = solver(
+                fields, nodes, positions, config.optimize, config.stop, config.mode,
+                snapshot_every=config.output.snapshots, on_iteration=tick,
+            )
+            results.append(cycle)
+            positions = cycle.positions
+            last = (fields, nodes)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return results, schedule, pre, last
+
+
+def register(
+    reference: np.ndarray,
+    matching: np.ndarray,
+    config: RunConfig | dict[str, Any] | None = None,
+    *,
+    ground_truth: np.ndarray | None = None,
+    progress: bool = False,
+) -> RegistrationResult:
+    """Register ``matching`` onto ``reference`` with the Jacobian-nullset method.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W)
+        Gray images: uint8, uint16 or float (float taken as already on [0, 1]).
+    config : RunConfig or dict, optional
+        A resolved config, or a mapping of (nested or dotted) overrides of the
+        defaults, e.g. ``{"mode": "local-rigid", "preset": "thesis"}``.
+    ground_truth : ndarray, shape (H, W, 2), optional
+        Known field with ``reference(x) = matching(x + u(x))``; adds EPE metrics.
+    progress : bool
+        Show a tqdm progress bar on stderr.
+
+    Returns
+    -------
+    RegistrationResult
+
+    Examples
+    --------
+    >>> import numpy as np, jacreg
+    >>> y, x = np.mgrid[0:32, 0:32]
+    >>> ref = np.exp(-((x - 15) ** 2 + (y - 16) ** 2) / 40.0)
+    >>> mat = np.exp(-((x - 16) ** 2 + (y - 16) ** 2) / 40.0)
+    >>> result = jacreg.register(ref, mat, {"preprocess.blur.count": 4})
+    >>> result.warped.shape
+    (32, 32)
+    """
+    if not isinstance(config, RunConfig):
+        config = as_config(config)
+    started = time.perf_counter()
+    reference, matching = check_pair(reference, matching)
+    if config.method != "jacobian":
+        from .baselines import register_baseline
+
+        return register_baseline(reference, matching, config, ground_truth=ground_truth,
+                                 started=started)
+    cycles, schedule, pre, (fields, nodes) = run_schedule(
+        reference, matching, config, progress=progress
+    )
+    original = identity_positions(reference.shape)
+    final = cycles[-1].positions
+    rendering = render(matching, final)
+    history = []
+    offset = 0
+    for index, (cycle, blur) in enumerate(zip(cycles, schedule, strict=True)):
+        for record in cycle.records:
+            row = {"cycle": index, "blur": blur, "iteration": record.iteration,
+                   "total_iteration": offset + record.iteration}
+            row.update({k: v for k, v in vars(record).items() if k != "iteration"})
+            history.append(row)
+        offset += cycle.iterations
+    snapshots = []
+    offset = 0
+    for cycle in cycles:
+        snapshots.extend((offset + it, pos) for it, pos in cycle.snapshots)
+        offset += cycle.iterations
+    at_start = evaluate(fields, nodes, original, config.optimize)
+    at_end = evaluate(fields, nodes, final, config.optimize)
+    result = RegistrationResult(
+        config=config,
+        reference=reference,
+        matching=matching,
+        reference_pre=pre[0],
+        matching_pre=pre[1],
+        original=original,
+        final=final,
+        cycle_positions=[c.positions for c in cycles],
+        cycles=[CycleSummary(b, c.iterations, c.stop_reason, c.optimize_time_s)
+                for c, b in zip(cycles, schedule, strict=True)],
+        history=history,
+        rendering=rendering,
+        det_initial=cycles[0].det_initial,
+        det_final=cycles[-1].det_final,
+        decompositions=[(c.decomposition_initial, c.decomposition_final) for c in cycles],
+        snapshots=snapshots,
+    )
+    result.metrics = compute_metrics(
+        result,
+        sad=(float(np.abs(at_start.det).sum()), float(np.abs(at_end.det).sum())),
+        cost=(float(at_start.cost.sum()), float(at_end.cost.sum())),
+        ground_truth=ground_truth,
+        wall_time_s=time.perf_counter() - started,
+    )
+    return result
+
+
+def compute_metrics(
+    result: RegistrationResult,
+    *,
+    sad: tuple[float, float] | None,
+    cost: tuple[float, float] | None,
+    ground_truth: np.ndarray | None,
+    wall_time_s: float,
+) -> dict[str, Any]:
+    """The figures of ``metrics.json`` (see the README for each key)."""
+    ref, mat = result.reference, result.matching
+    covered = result.rendering.covered
+    warped = result.rendering.warped
+    metrics: dict[str, Any] = {
+        "method": result.config.method,
+        "mode": result.config.mode,
+        "sad_initial": sad[0] if sad else None,
+        "sad_final": sad[1] if sad else None,
+        "cost_initial": cost[0] if cost else None,
+        "cost_final": cost[1] if cost else None,
+        "ncc_before": ncc(ref, mat, covered),
+        "ncc_after": ncc(ref, warped, covered),
+        "mse_before": mse(ref, mat, covered),
+        "mse_after": mse(ref, warped, covered),
+        "mi_before": mutual_information(ref[covered], mat[covered]),
+        "mi_after": mutual_information(ref[covered], warped[covered]),
+        "coverage": float(covered.mean()),
+        "fold_fraction": fold_fraction(result.final),
+        "jacobian_min": map_jacobian_min(result.rendering.field),
+        "mean_displacement_px": float(
+            np.linalg.norm(result.final - result.original, axis=-1).mean()
+        ),
+        "iterations": int(sum(c.iterations for c in result.cycles)),
+        "cycles": [vars(c) for c in result.cycles],
+        "wall_time_s": wall_time_s,
+        "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
+        "jacreg_version": __version__,
+    }
+    if ground_truth is not None:
+        truth = np.asarray(ground_truth, dtype=np.float64)
+        epe = endpoint_error(result.rendering.field, truth)
+        epe_identity = endpoint_error(np.zeros_like(truth), truth)
+        metrics.update(
+            epe_mean=epe,
+            epe_identity=epe_identity,
+            epe_ratio=epe / epe_identity if epe_identity > 0 else None,
+        )
+    return metrics
+
+
+def as_config(overrides: dict[str, Any] | None) -> RunConfig:
+    """A :class:`RunConfig` from nested and/or dotted overrides of the defaults."""
+    overrides = dict(overrides or {})
+    dotted = {k: v for k, v in overrides.items() if "." in k}
+    nested = {k: v for k, v in overrides.items() if "." not in k}
+    return resolve(nested, dotted)

@@ -1,0 +1,599 @@
+"""Generate the synthetic sample image pairs with ground-truth fields.
+
+Run from the repository root::
+
+    python samples/make_samples.py
+
+The pairs are written next to this script, into
+``<size>/<pair>/{reference.png, matching.png, field.npy}``, together with a
+``manifest.json`` listing every pair.
+
+Field convention
+----------------
+A ground-truth field ``u`` has shape ``(H, W, 2)`` (float32) and holds
+``(dx, dy)`` in pixels (x = column, y = row, pixel centres at integer
+coordinates). It is defined in the *reference* frame such that::
+
+    reference(x) = matching(x + u(x))
+
+i.e. ``cv2.remap(matching, gx + u[..., 0], gy + u[..., 1], cv2.INTER_LINEAR)``
+approximates ``reference`` with ``gx, gy = np.meshgrid(arange(W), arange(H))``.
+
+Each pair is built analytically from a transform ``T`` (pixel coordinates to
+pixel coordinates): ``reference(x) = f(x)`` and ``matching(y) = f(T^-1(y))``
+for an analytic image ``f``, hence ``u(x) = T(x) - x``. Both images are
+rendered with 4x4 supersampling per pixel and quantized to 8 bits.
+
+Everything is deterministic: there is no randomness at all.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+SAMPLES_DIR = Path(__file__).resolve().parent
+
+SIZES = (32, 64, 128, 256)
+"""Image side lengths (square images) that are generated."""
+
+REFERENCE_SIZE = 32
+"""Size at which the pixel magnitudes below are specified."""
+
+SUPERSAMPLING = 4
+"""Samples per pixel along each axis (4x4 box-filter anti-aliasing)."""
+
+PHANTOM_MARGIN = 1.1
+"""The image spans ``[-PHANTOM_MARGIN, PHANTOM_MARGIN]`` in phantom units."""
+
+PHANTOM_WINDOW = 0.5
+"""Phantom values ``[0, PHANTOM_WINDOW]`` are mapped linearly to 0..255."""
+
+TRANSLATION_PX = (1.5, -1.0)
+"""(dx, dy) of the ``translation`` pair, in px at ``REFERENCE_SIZE``."""
+
+TEMPLATE_SHIFT_PX = (2.0, 1.0)
+"""(dx, dy) of the ``template_shift`` pair, in px at ``REFERENCE_SIZE``."""
+
+ELASTIC_MAX_PX = 2.0
+"""Maximum displacement magnitude of ``elastic``, in px at ``REFERENCE_SIZE``."""
+
+ELASTIC_SIGMA = 0.25
+"""Standard deviation of the elastic Gaussian bumps, as a fraction of size."""
+
+ELASTIC_BUMPS = np.array(
+    [
+        # centre x, centre y (fractions of the side), vector dx, dy (relative)
+        [0.35, 0.40, 1.0, 0.6],
+        [0.65, 0.35, -0.7, 0.9],
+        [0.45, 0.70, 0.8, -0.5],
+        [0.70, 0.65, -0.6, -0.8],
+    ]
+)
+"""Fixed Gaussian bumps of the elastic deformation."""
+
+ELASTIC_ITERATIONS = 30
+"""Fixed-point iterations used to invert the elastic transform."""
+
+PLATEAU_VALUE = 0.0
+"""Constant (black) value of the plateau around the template."""
+
+# Modified ("Toft") Shepp-Logan phantom, coordinates with y pointing *up*:
+# intensity, semi-axis a, semi-axis b, centre x0, centre y0, angle (degrees).
+SHEPP_LOGAN_ELLIPSES = np.array(
+    [
+        [1.0, 0.6900, 0.9200, 0.00, 0.0000, 0.0],
+        [-0.8, 0.6624, 0.8740, 0.00, -0.0184, 0.0],
+        [-0.2, 0.1100, 0.3100, 0.22, 0.0000, -18.0],
+        [-0.2, 0.1600, 0.4100, -0.22, 0.0000, 18.0],
+        [0.1, 0.2100, 0.2500, 0.00, 0.3500, 0.0],
+        [0.1, 0.0460, 0.0460, 0.00, 0.1000, 0.0],
+        [0.1, 0.0460, 0.0460, 0.00, -0.1000, 0.0],
+        [0.1, 0.0460, 0.0230, -0.08, -0.6050, 0.0],
+        [0.1, 0.0230, 0.0230, 0.00, -0.6060, 0.0],
+        [0.1, 0.0230, 0.0460, 0.06, -0.6050, 0.0],
+    ]
+)
+
+# Template blob, coordinates relative to the image centre in units of the
+# image side, y pointing *down*: value added (0..255 scale), a, b, x0, y0,
+# angle (degrees). Overall diameter is about 40 % of the side.
+TEMPLATE_ELLIPSES = np.array(
+    [
+        [110.0, 0.200, 0.170, 0.00, 0.00, 20.0],  # body
+        [80.0, 0.120, 0.100, 0.03, -0.02, 0.0],  # ring (outer) ...
+        [-80.0, 0.080, 0.065, 0.03, -0.02, 0.0],  # ... minus its inside
+        [-70.0, 0.050, 0.025, -0.09, 0.06, -30.0],  # dark slit
+        [120.0, 0.030, 0.030, 0.08, 0.08, 0.0],  # bright dot
+        [60.0, 0.040, 0.020, -0.05, -0.11, 45.0],  # small bright ellipse
+    ]
+)
+
+DESCRIPTIONS = {
+    "phantom_rot05": "Shepp-Logan phantom; matching rotated 5 deg clockwise "
+    "(as displayed) about the image centre.",
+    "phantom_rot10": "Shepp-Logan phantom; matching rotated 10 deg clockwise "
+    "(as displayed) about the image centre.",
+    "phantom_rot15": "Shepp-Logan phantom; matching rotated 15 deg clockwise "
+    "(as displayed) about the image centre.",
+    "translation": "Shepp-Logan phantom; matching translated by "
+    "(1.5, -1.0) px at 32 px, scaled with size/32.",
+    "elastic": "Shepp-Logan phantom; smooth invertible elastic deformation "
+    "(4 tapered Gaussian bumps, max 2 px at 32 px, scaled with size/32).",
+    "template_shift": "Structured template blob on a flat black plateau; "
+    "matching shifted by (2, 1) px at 32 px, scaled with size/32.",
+}
+
+PAIRS = tuple(DESCRIPTIONS)
+"""Names of all generated pairs."""
+
+Transform = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+Image = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
+
+
+# ---------------------------------------------------------------------------
+# Sampling helpers
+# ---------------------------------------------------------------------------
+
+
+def pixel_grid(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return the pixel-centre coordinates of a square image.
+
+    Parameters
+    ----------
+    size : int
+        Image side length in pixels.
+
+    Returns
+    -------
+    gx, gy : ndarray, shape (size, size), float64
+        Column and row coordinates of every pixel centre.
+    """
+    r = np.arange(size, dtype=np.float64)
+    return np.meshgrid(r, r)
+
+
+def supersample_grid(size: int, factor: int = SUPERSAMPLING) -> tuple[np.ndarray, np.ndarray]:
+    """Return regularly spaced sub-pixel sample positions.
+
+    Parameters
+    ----------
+    size : int
+        Image side length in pixels.
+    factor : int, optional
+        Number of samples per pixel along each axis.
+
+    Returns
+    -------
+    sx, sy : ndarray, shape (size, size, factor**2), float64
+        Column and row coordinates of the samples of every pixel, spread
+        uniformly over the pixel square ``[c - 0.5, c + 0.5]``.
+    """
+    offsets = (np.arange(factor) + 0.5) / factor - 0.5
+    ox, oy = np.meshgrid(offsets, offsets)
+    gx, gy = pixel_grid(size)
+    sx = gx[..., None] + ox.ravel()[None, None, :]
+    sy = gy[..., None] + oy.ravel()[None, None, :]
+    return sx, sy
+
+
+def render(image: Image, size: int, inverse: Transform | None = None) -> np.ndarray:
+    """Render an analytic image with box-filter supersampling.
+
+    Parameters
+    ----------
+    image : callable
+        ``image(x, y, size) -> intensity`` evaluated at pixel coordinates.
+    size : int
+        Image side length in pixels.
+    inverse : callable, optional
+        ``T^-1``; when given the rendered image is ``image(T^-1(y))``.
+
+    Returns
+    -------
+    ndarray, shape (size, size), float64
+        Mean of the supersamples of every pixel (0..255 scale).
+    """
+    sx, sy = supersample_grid(size)
+    if inverse is not None:
+        sx, sy = inverse(sx, sy)
+    return image(sx, sy, size).mean(axis=-1)
+
+
+def quantize(image: np.ndarray) -> np.ndarray:
+    """Round a 0..255 float image to uint8 (values clipped)."""
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
+def ellipse_mask(x: np.ndarray, y: np.ndarray, params: np.ndarray) -> np.ndarray:
+    """Indicator of a filled, rotated ellipse.
+
+    Parameters
+    ----------
+    x, y : ndarray
+        Coordinates (any common shape) in the ellipse's coordinate system.
+    params : ndarray, shape (5,)
+        ``a, b, x0, y0, angle_deg``: semi-axes, centre and rotation of the
+        ``a`` axis from the x axis (counter-clockwise for y up).
+
+    Returns
+    -------
+    ndarray of bool
+        True inside the ellipse (boundary included).
+    """
+    a, b, x0, y0, angle = params
+    phi = np.deg2rad(angle)
+    dx, dy = x - x0, y - y0
+    xr = dx * np.cos(phi) + dy * np.sin(phi)
+    yr = -dx * np.sin(phi) + dy * np.cos(phi)
+    return (xr / a) ** 2 + (yr / b) ** 2 <= 1.0
+
+
+def sum_of_ellipses(x: np.ndarray, y: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Sum of constant-intensity ellipses.
+
+    Parameters
+    ----------
+    x, y : ndarray
+        Coordinates in the table's coordinate system.
+    table : ndarray, shape (n, 6)
+        Rows ``value, a, b, x0, y0, angle_deg``.
+
+    Returns
+    -------
+    ndarray, float64
+        Sum of ``value`` over the ellipses containing each point.
+    """
+    out = np.zeros(np.broadcast(x, y).shape)
+    for row in table:  # loop over ellipses only; pixels are vectorized
+        out += row[0] * ellipse_mask(x, y, row[1:])
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Analytic images
+# ---------------------------------------------------------------------------
+
+
+def phantom(x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
+    """Modified Shepp-Logan phantom at continuous pixel coordinates.
+
+    Parameters
+    ----------
+    x, y : ndarray
+        Column and row coordinates (pixel centres at integers).
+    size : int
+        Image side; the image centre ``(size - 1) / 2`` maps to the phantom
+        origin and the image spans ``[-PHANTOM_MARGIN, PHANTOM_MARGIN]``.
+
+    Returns
+    -------
+    ndarray, float64
+        Displayed intensity in 0..255 (phantom values ``[0, PHANTOM_WINDOW]``
+        mapped linearly, so brain ~102, inner structures ~153, skull 255).
+    """
+    centre = (size - 1) / 2.0
+    scale = (size / 2.0) / PHANTOM_MARGIN
+    px = (x - centre) / scale
+    py = -(y - centre) / scale  # phantom y points up
+    value = sum_of_ellipses(px, py, SHEPP_LOGAN_ELLIPSES)
+    return 255.0 * np.clip(value / PHANTOM_WINDOW, 0.0, 1.0)
+
+
+def template(x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
+    """Structured blob on a constant dark plateau.
+
+    Parameters
+    ----------
+    x, y : ndarray
+        Column and row coordinates (pixel centres at integers).
+    size : int
+        Image side; the blob is centred and ~40 % of the side wide.
+
+    Returns
+    -------
+    ndarray, float64
+        Intensity in 0..255, ``PLATEAU_VALUE`` outside the blob.
+    """
+    centre = (size - 1) / 2.0
+    tx, ty = (x - centre) / size, (y - centre) / size
+    value = PLATEAU_VALUE + sum_of_ellipses(tx, ty, TEMPLATE_ELLIPSES)
+    return np.clip(value, 0.0, 255.0)
+
+
+# ---------------------------------------------------------------------------
+# Transforms (pixel coordinates -> pixel coordinates)
+# ---------------------------------------------------------------------------
+
+
+def scale_px(value: float, size: int) -> float:
+    """Scale a magnitude given in px at ``REFERENCE_SIZE`` to ``size``."""
+    return value * size / REFERENCE_SIZE
+
+
+def rotation(angle_deg: float, size: int) -> tuple[Transform, Transform]:
+    """Rotation about the image centre, clockwise as displayed (y down).
+
+    Parameters
+    ----------
+    angle_deg : float
+        Clockwise rotation angle in degrees.
+    size : int
+        Image side; the centre is ``((size - 1) / 2, (size - 1) / 2)``.
+
+    Returns
+    -------
+    forward, inverse : callable
+        ``T`` and ``T^-1``, each ``(x, y) -> (x', y')``.
+    """
+    c = (size - 1) / 2.0
+
+    def rotate(theta: float) -> Transform:
+        cos, sin = np.cos(theta), np.sin(theta)
+
+        def apply(x, y):
+            dx, dy = x - c, y - c
+            return c + cos * dx - sin * dy, c + sin * dx + cos * dy
+
+        return apply
+
+    theta = np.deg2rad(angle_deg)
+    return rotate(theta), rotate(-theta)
+
+
+def translation(shift_px: tuple[float, float], size: int) -> tuple[Transform, Transform]:
+    """Translation by a vector given in px at ``REFERENCE_SIZE``.
+
+    Returns
+    -------
+    forward, inverse : callable
+        ``T(x) = x + t`` and ``T^-1(y) = y - t``.
+    """
+    tx, ty = (scale_px(v, size) for v in shift_px)
+    return (lambda x, y: (x + tx, y + ty)), (lambda x, y: (x - tx, y - ty))
+
+
+def border_taper(t: np.ndarray) -> np.ndarray:
+    """Smooth 1-D window, ``sin(pi t)**2``: 1 at the centre, 0 at t = 0, 1."""
+    return np.sin(np.pi * t) ** 2
+
+
+def elastic_raw(x: np.ndarray, y: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unnormalized elastic displacement: tapered sum of Gaussian bumps.
+
+    Parameters
+    ----------
+    x, y : ndarray
+        Column and row coordinates.
+    size : int
+        Image side.
+
+    Returns
+    -------
+    dx, dy : ndarray
+        Displacement components (arbitrary overall scale).
+    """
+    sigma = ELASTIC_SIGMA * size
+    dx = np.zeros(np.broadcast(x, y).shape)
+    dy = np.zeros_like(dx)
+    for cx, cy, vx, vy in ELASTIC_BUMPS:  # loop over bumps only
+        r2 = (x - cx * (size - 1)) ** 2 + (y - cy * (size - 1)) ** 2
+        g = np.exp(-r2 / (2.0 * sigma**2))
+        dx += vx * g
+        dy += vy * g
+    taper = border_taper(x / (size - 1)) * border_taper(y / (size - 1))
+    return dx * taper, dy * taper
+
+
+def elastic(size: int) -> tuple[Transform, Transform]:
+    """Smooth invertible elastic transform ``T(x) = x + d(x)``.
+
+    ``d`` is scaled so that its maximum magnitude over the pixel centres is
+    ``ELASTIC_MAX_PX`` px at ``REFERENCE_SIZE`` (scaled with size). The
+    inverse is computed by the fixed-point iteration ``x <- y - d(x)``,
+    which converges because ``d`` is a contraction (``|grad d| < 1``).
+
+    Returns
+    -------
+    forward, inverse : callable
+        ``T`` and ``T^-1``, each ``(x, y) -> (x', y')``.
+    """
+    gx, gy = pixel_grid(size)
+    rx, ry = elastic_raw(gx, gy, size)
+    gain = scale_px(ELASTIC_MAX_PX, size) / np.hypot(rx, ry).max()
+
+    def displacement(x, y):
+        dx, dy = elastic_raw(x, y, size)
+        return gain * dx, gain * dy
+
+    def forward(x, y):
+        dx, dy = displacement(x, y)
+        return x + dx, y + dy
+
+    def inverse(x, y):
+        ix, iy = x, y
+        for _ in range(ELASTIC_ITERATIONS):
+            dx, dy = displacement(ix, iy)
+            ix, iy = x - dx, y - dy
+        return ix, iy
+
+    return forward, inverse
+
+
+def field_from_transform(forward: Transform, size: int) -> np.ndarray:
+    """Ground-truth field ``u(x) = T(x) - x`` at the pixel centres.
+
+    Returns
+    -------
+    ndarray, shape (size, size, 2), float32
+        ``(dx, dy)`` in pixels, reference frame.
+    """
+    gx, gy = pixel_grid(size)
+    tx, ty = forward(gx, gy)
+    return np.stack([tx - gx, ty - gy], axis=-1).astype(np.float32)
+
+
+def jacobian_determinant(field: np.ndarray) -> np.ndarray:
+    """Finite-difference determinant of the Jacobian of ``x + u(x)``."""
+    dux_dy, dux_dx = np.gradient(field[..., 0].astype(np.float64))
+    duy_dy, duy_dx = np.gradient(field[..., 1].astype(np.float64))
+    return (1.0 + dux_dx) * (1.0 + duy_dy) - dux_dy * duy_dx
+
+
+# ---------------------------------------------------------------------------
+# Pairs
+# ---------------------------------------------------------------------------
+
+
+def pair_definition(name: str, size: int) -> tuple[Image, tuple[Transform, Transform]]:
+    """Return the analytic image and the transform ``(T, T^-1)`` of a pair."""
+    if name.startswith("phantom_rot"):
+        return phantom, rotation(float(name[len("phantom_rot") :]), size)
+    if name == "translation":
+        return phantom, translation(TRANSLATION_PX, size)
+    if name == "elastic":
+        return phantom, elastic(size)
+    if name == "template_shift":
+        return template, translation(TEMPLATE_SHIFT_PX, size)
+    raise ValueError(f"unknown pair {name!r}; expected one of {PAIRS}")
+
+
+def make_pair(name: str, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Generate one sample pair in memory.
+
+    Parameters
+    ----------
+    name : str
+        One of ``PAIRS``.
+    size : int
+        Image side length in pixels.
+
+    Returns
+    -------
+    reference : ndarray, shape (size, size), uint8
+    matching : ndarray, shape (size, size), uint8
+    field : ndarray, shape (size, size, 2), float32
+        ``(dx, dy)`` with ``reference(x) = matching(x + field(x))``.
+    """
+    image, (forward, inverse) = pair_definition(name, size)
+    reference = quantize(render(image, size))
+    matching = quantize(render(image, size, inverse))
+    return reference, matching, field_from_transform(forward, size)
+
+
+# ---------------------------------------------------------------------------
+# Checks and output
+# ---------------------------------------------------------------------------
+
+
+def warp_matching(matching: np.ndarray, field: np.ndarray) -> np.ndarray:
+    """Resample ``matching`` at ``x + field(x)`` (bilinear), float32 result."""
+    h, w = matching.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(
+        matching.astype(np.float32),
+        gx + field[..., 0],
+        gy + field[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+
+
+def interior_mad(a: np.ndarray, b: np.ndarray, border: float = 0.1) -> float:
+    """Mean absolute difference over the interior (``border`` excluded)."""
+    h, w = a.shape
+    bh, bw = int(round(border * h)), int(round(border * w))
+    diff = np.abs(a.astype(np.float64) - b.astype(np.float64))
+    return float(diff[bh : h - bh, bw : w - bw].mean())
+
+
+def check_pair(
+    reference: np.ndarray, matching: np.ndarray, field: np.ndarray, sigma: float = 0.0
+) -> tuple[float, float]:
+    """Check a pair against its field.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W)
+        The two images.
+    field : ndarray, shape (H, W, 2)
+        Ground-truth field (reference frame).
+    sigma : float, optional
+        If positive, both compared images are first smoothed with a Gaussian
+        of this standard deviation (px). This suppresses the bilinear
+        interpolation error of sub-pixel structures (the skull is thinner
+        than a pixel at 32 px), which otherwise dominates tiny motions.
+
+    Returns
+    -------
+    identity, remapped : float
+        Interior mean absolute differences between ``reference`` and
+        ``matching``, and between ``reference`` and the remapped matching.
+    """
+    warped = warp_matching(matching, field)
+    images = [reference.astype(np.float32), matching.astype(np.float32), warped]
+    if sigma > 0:
+        images = [cv2.GaussianBlur(im, (0, 0), sigma) for im in images]
+    ref, mat, war = images
+    return interior_mad(ref, mat), interior_mad(ref, war)
+
+
+def write_pair(
+    folder: Path, reference: np.ndarray, matching: np.ndarray, field: np.ndarray
+) -> None:
+    """Write ``reference.png``, ``matching.png`` and ``field.npy``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for fname, img in (("reference.png", reference), ("matching.png", matching)):
+        if not cv2.imwrite(str(folder / fname), img):
+            raise OSError(f"could not write {folder / fname}")
+    np.save(folder / "field.npy", field)
+
+
+def manifest_entry(size: int, name: str) -> dict:
+    """Manifest record of one pair, paths relative to the samples folder."""
+    rel = f"{size}/{name}"
+    return {
+        "size": size,
+        "pair": name,
+        "reference": f"{rel}/reference.png",
+        "matching": f"{rel}/matching.png",
+        "field": f"{rel}/field.npy",
+        "description": DESCRIPTIONS[name],
+    }
+
+
+def main(out_dir: Path = SAMPLES_DIR) -> None:
+    """Generate, check and write every pair plus ``manifest.json``.
+
+    For every pair the interior mean absolute difference to the reference is
+    printed for the matching image as is ("identity") and remapped by the
+    field, both raw and after a 1 px Gaussian smoothing. Generation stops if
+    the field does not clearly align the smoothed images or if the Jacobian
+    determinant of ``x + u(x)`` is not positive.
+    """
+    print("size pair            identity remapped | smoothed: identity remapped | max|u| min detJ")
+    manifest = []
+    for size in SIZES:
+        for name in PAIRS:
+            reference, matching, field = make_pair(name, size)
+            raw = check_pair(reference, matching, field)
+            smooth = check_pair(reference, matching, field, sigma=1.0)
+            max_u = float(np.hypot(field[..., 0], field[..., 1]).max())
+            min_jac = float(jacobian_determinant(field).min())
+            print(
+                f"{size:4d} {name:15s} {raw[0]:8.3f} {raw[1]:8.3f} |"
+                f"           {smooth[0]:8.3f} {smooth[1]:8.3f} | {max_u:6.3f} {min_jac:7.3f}"
+            )
+            if min_jac <= 0 or not smooth[1] <= 0.5 * smooth[0]:
+                raise RuntimeError(f"convention check failed for {size}/{name}")
+            write_pair(out_dir / str(size) / name, reference, matching, field)
+            manifest.append(manifest_entry(size, name))
+    (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

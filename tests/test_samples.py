@@ -1,0 +1,114 @@
+"""Checks of the committed sample pairs in ``samples/``.
+
+Field convention under test: ``reference(x) = matching(x + u(x))``, i.e.
+``cv2.remap(matching, gx + u[..., 0], gy + u[..., 1], cv2.INTER_LINEAR)``
+approximates ``reference``.
+"""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+SAMPLES = Path(__file__).parents[1] / "samples"
+MANIFEST = json.loads((SAMPLES / "manifest.json").read_text())
+SMALL = [e for e in MANIFEST if e["size"] in (32, 64)]
+
+# At 32 px the 5 degree rotation moves the interior by < 1 px on average; the
+# bilinear interpolation error of the sub-pixel thin skull is then as large
+# as the raw identity difference, so only the smoothed comparison applies.
+TINY_RAW = {(32, "phantom_rot05")}
+
+
+def entry_id(entry):
+    """Readable pytest id of a manifest entry."""
+    return f"{entry['size']}-{entry['pair']}"
+
+
+def load(entry):
+    """Load ``(reference, matching, field)`` of a manifest entry."""
+    reference = cv2.imread(str(SAMPLES / entry["reference"]), cv2.IMREAD_UNCHANGED)
+    matching = cv2.imread(str(SAMPLES / entry["matching"]), cv2.IMREAD_UNCHANGED)
+    field = np.load(SAMPLES / entry["field"])
+    return reference, matching, field
+
+
+def remap(matching, field):
+    """Resample ``matching`` at ``x + field(x)`` with bilinear interpolation."""
+    h, w = matching.shape
+    gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    return cv2.remap(matching, gx + field[..., 0], gy + field[..., 1], cv2.INTER_LINEAR)
+
+
+def interior_mad(a, b, border=0.1):
+    """Mean absolute difference with a ``border`` fraction excluded per side."""
+    h, w = a.shape
+    bh, bw = int(round(border * h)), int(round(border * w))
+    diff = np.abs(a.astype(np.float64) - b.astype(np.float64))
+    return diff[bh : h - bh, bw : w - bw].mean()
+
+
+@pytest.fixture(scope="module")
+def make_samples():
+    """The generator script, imported from its path."""
+    spec = importlib.util.spec_from_file_location("make_samples", SAMPLES / "make_samples.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_manifest_lists_every_size_and_pair():
+    keys = [(e["size"], e["pair"]) for e in MANIFEST]
+    assert len(keys) == len(set(keys))
+    sizes = {e["size"] for e in MANIFEST}
+    pairs = {e["pair"] for e in MANIFEST}
+    assert sizes == {32, 64, 128, 256}
+    assert len(keys) == len(sizes) * len(pairs)
+
+
+@pytest.mark.parametrize("entry", MANIFEST, ids=entry_id)
+def test_pair_files(entry):
+    for key in ("reference", "matching", "field"):
+        assert (SAMPLES / entry[key]).is_file(), entry[key]
+    reference, matching, field = load(entry)
+    size = entry["size"]
+    for image in (reference, matching):
+        assert image is not None
+        assert image.dtype == np.uint8
+        assert image.shape == (size, size)
+    assert field.dtype == np.float32
+    assert field.shape == (size, size, 2)
+    assert np.isfinite(field).all()
+
+
+@pytest.mark.parametrize("entry", SMALL, ids=entry_id)
+def test_field_aligns_matching_to_reference(entry):
+    reference, matching, field = load(entry)
+    warped = remap(matching, field)
+
+    # Raw comparison, as the registration code would do it.
+    if (entry["size"], entry["pair"]) not in TINY_RAW:
+        identity = interior_mad(reference, matching)
+        remapped = interior_mad(reference, warped)
+        assert remapped <= 0.6 * identity, (identity, remapped)
+
+    # After a 1 px smoothing that suppresses sub-pixel interpolation error.
+    def smooth(image):
+        return cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0)
+
+    identity = interior_mad(smooth(reference), smooth(matching))
+    remapped = interior_mad(smooth(reference), smooth(warped))
+    assert remapped <= 0.5 * identity, (identity, remapped)
+
+
+@pytest.mark.parametrize("entry", [e for e in MANIFEST if e["size"] == 32], ids=entry_id)
+def test_generator_reproduces_committed_32px_pairs(make_samples, entry):
+    reference, matching, field = make_samples.make_pair(entry["pair"], entry["size"])
+    committed_ref, committed_mat, committed_field = load(entry)
+    np.testing.assert_array_equal(reference, committed_ref)
+    np.testing.assert_array_equal(matching, committed_mat)
+    assert field.dtype == np.float32
+    np.testing.assert_allclose(field, committed_field, rtol=0, atol=1e-5)
