@@ -1,0 +1,115 @@
+"""Command line: ``jacreg run``, ``jacreg validate``, ``jacreg sweep``.
+
+The commands only parse options and call library functions; every error a
+user can cause comes out as one line on stderr with exit status 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .config import dump_yaml, load_config
+from .errors import JacregError, UsageError
+
+
+def _fail(message: str, code: int) -> None:
+    click.echo(f"jacreg: error: {message}", err=True)
+    sys.exit(code)
+
+
+def reported(func):
+    """Turn jacreg's exceptions into one line on stderr and an exit status."""
+
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):
+        try:
+            return func(*args, **kwargs)
+        except UsageError as exc:
+            _fail(str(exc), 2)
+        except JacregError as exc:
+            _fail(str(exc), 1)
+        except KeyboardInterrupt:
+            _fail("interrupted; no output folder was completed", 130)
+
+    return wrapper
+
+
+config_argument = click.argument(
+    "config", type=click.Path(dir_okay=False, path_type=Path)
+)
+set_option = click.option(
+    "--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE",
+    help="Override a config key, e.g. --set optimize.step=0.25 (repeatable).",
+)
+output_option = click.option(
+    "-o", "--output", type=click.Path(file_okay=False, path_type=Path),
+    help="Output folder (default: output.folder of the config, else out/<config name>).",
+)
+force_option = click.option("--force", is_flag=True, help="Replace an existing output folder.")
+quiet_option = click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="jacreg")
+def main() -> None:
+    """Elastic registration of 2D gray images along the Jacobian nullset."""
+
+
+@main.command()
+@config_argument
+@output_option
+@set_option
+@force_option
+@quiet_option
+@reported
+def run(config: Path, output: Path | None, overrides: tuple[str, ...], force: bool,
+        quiet: bool) -> None:
+    """Register the image pair of CONFIG and write the output folder."""
+    from .run import run_experiment
+
+    folder, result = run_experiment(config, output, overrides=list(overrides), force=force,
+                                    progress=not quiet)
+    metrics = result.metrics
+    if not quiet:
+        click.echo(
+            f"{folder}: {metrics['iterations']} iterations in {metrics['wall_time_s']:.1f} s, "
+            f"NCC {metrics['ncc_before']:.3f} -> {metrics['ncc_after']:.3f}, "
+            f"fold fraction {metrics['fold_fraction']:.3f}",
+            err=True,
+        )
+
+
+@main.command()
+@config_argument
+@set_option
+@reported
+def validate(config: Path, overrides: tuple[str, ...]) -> None:
+    """Print the resolved config of CONFIG (defaults filled in), or the error."""
+    click.echo(dump_yaml(load_config(config, list(overrides))), nl=False)
+
+
+@main.command()
+@config_argument
+@output_option
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
+              help="Grid points run at once (default: the number of cores).")
+@click.option("--scheduler", metavar="ADDRESS", default=None,
+              help="Send the runs to a Dask distributed scheduler, e.g. tcp://host:8786.")
+@force_option
+@quiet_option
+@reported
+def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | None,
+          force: bool, quiet: bool) -> None:
+    """Run the parameter grid of CONFIG's sweep: section; write runs, summary, montage."""
+    from .sweep import run_sweep
+
+    run_sweep(config, output, jobs=jobs, scheduler=scheduler, force=force, progress=not quiet)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
