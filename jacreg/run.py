@@ -13,7 +13,7 @@ import numpy as np
 from . import __version__
 from .config import RunConfig, dump_yaml, load_config
 from .errors import ConfigError
-from .io import read_field, read_image, staged_folder, write_json, write_png
+from .io import check_pair, read_field, read_image, staged_folder, write_json, write_png
 from .nullset import crossing_points, label_regions, sign_classes
 from .plots import (
     checkerboard,
@@ -46,6 +46,7 @@ def load_inputs(config: RunConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray |
         raise ConfigError(f"config key '{missing}' is required (an image path)")
     reference = read_image(config.reference, "reference")
     matching = read_image(config.matching, "matching")
+    check_pair(reference, matching)
     truth = read_field(config.ground_truth, reference.shape) if config.ground_truth else None
     return reference, matching, truth
 
