@@ -55,7 +55,9 @@ class PreprocessConfig(_Section):
 
 class MultiscaleConfig(_Section):
     enabled: bool = Field(True, description="Coarse-to-fine cycles over decreasing blur counts.")
-    step: int | None = Field(None, ge=1, description="Blur decrement per cycle (None: max(1, B//8)).")
+    step: int | None = Field(
+        None, ge=1, description="Blur decrement per cycle (None: max(1, B // 8))."
+    )
     schedule: Literal["linear", "halving"] | list[int] = Field(
         "linear", description="'linear' (B, B-s, ..., 0), 'halving', or an explicit list."
     )
@@ -253,7 +255,7 @@ def set_path(raw: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
 
 def _format_validation_error(exc: ValidationError) -> str:
     err = exc.errors()[0]
-    path = ".".join(str(p) for p in err["loc"] if not isinstance(p, int) or True)
+    path = ".".join(str(p) for p in err["loc"])
     value = err.get("input")
     shown = "" if isinstance(value, dict) else f" (got {value!r})"
     return f"config key '{path}': {err['msg']}{shown}"
@@ -283,15 +285,19 @@ def resolve(
     raw = copy.deepcopy(raw or {})
     if not isinstance(raw, dict):
         raise ConfigError("the config's top level must be a mapping of keys")
-    items = overrides.items() if isinstance(overrides, dict) else map(parse_override, overrides or [])
+    if isinstance(overrides, dict):
+        items = overrides.items()
+    else:
+        items = map(parse_override, overrides or [])
     for key, value in items:
         raw = set_path(raw, key, value)
     check_keys(raw)
     preset = raw.get("preset")
     if preset is not None:
         if preset not in PRESETS:
+            hint = _suggest(str(preset), list(PRESETS))
             raise ConfigError(
-                f"config key 'preset': unknown preset {preset!r}{_suggest(str(preset), list(PRESETS))}"
+                f"config key 'preset': unknown preset {preset!r}{hint}"
                 f"; choose one of {', '.join(PRESETS)}"
             )
         raw = deep_merge(PRESETS[preset], raw)

@@ -147,14 +147,22 @@ def continuous_scatterplot(
     hits = np.zeros(len(tris), dtype=np.int64)
     large = np.flatnonzero(area >= _MIN_BIN_AREA)
     if large.size:
-        _splat(density, hits, large, us, vs, TRIANGLE_AREA / area, bins)
+        weight = np.zeros_like(area)
+        weight[large] = TRIANGLE_AREA / area[large]
+        _splat(density, hits, large, us, vs, weight, bins)
     # the degenerate and the missed triangles: all their mass into the centroid bin
     rest = np.flatnonzero(hits == 0)
-    col = np.floor(us[rest].mean(axis=1)).astype(np.int64)
-    row = np.floor(vs[rest].mean(axis=1)).astype(np.int64)
-    ok = (col >= 0) & (col < bins) & (row >= 0) & (row < bins)
-    density += np.bincount(row[ok] * bins + col[ok], minlength=bins * bins) * TRIANGLE_AREA
+    cu, cv = us[rest].mean(axis=1), vs[rest].mean(axis=1)
+    ok = (cu >= 0) & (cu <= bins) & (cv >= 0) & (cv <= bins)  # the window's top edge belongs in
+    col = np.minimum(cu[ok].astype(np.int64), bins - 1)
+    row = np.minimum(cv[ok].astype(np.int64), bins - 1)
+    density += np.bincount(row * bins + col, minlength=bins * bins) * TRIANGLE_AREA
     return density.reshape(bins, bins), extent
+
+
+def _spans(n: np.ndarray) -> np.ndarray:
+    """``[0, .., n_0 - 1, 0, .., n_1 - 1, ...]``: the local index within each repeat."""
+    return np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
 
 
 def _splat(
@@ -168,42 +176,55 @@ def _splat(
 ) -> None:
     """Add ``weight[t]`` to every bin whose centre lies in triangle ``t`` (in place).
 
-    The candidates are each triangle's bounding box of bin centres, generated
-    for all triangles of a batch at once (the trick of :func:`jacreg.render.rasterize`);
-    ``hits[t]`` counts the bins triangle ``t`` covered. Triangles are CCW.
+    Candidates are generated for all triangles of a batch at once with the
+    repeat/arange trick of :func:`jacreg.render.rasterize`, but per bin row
+    (scanline) rather than per bounding box: each row's candidate columns are
+    the span between the row's crossings with the triangle's edges, widened by
+    a hair, so that slivers cost no more than their area. The inside test is
+    then exact (barycentric, top-left rule on shared edges). ``hits[t]``
+    counts the bins triangle ``t`` covered. Triangles must be counter-clockwise.
     """
-    c0 = np.clip(np.ceil(us.min(axis=1) - 0.5 - _INSIDE_EPS), 0, bins).astype(np.int64)
-    c1 = np.clip(np.floor(us.max(axis=1) - 0.5 + _INSIDE_EPS), -1, bins - 1).astype(np.int64)
-    r0 = np.clip(np.ceil(vs.min(axis=1) - 0.5 - _INSIDE_EPS), 0, bins).astype(np.int64)
-    r1 = np.clip(np.floor(vs.max(axis=1) - 0.5 + _INSIDE_EPS), -1, bins - 1).astype(np.int64)
-    widths = np.maximum(c1 - c0 + 1, 0)
-    counts = widths * np.maximum(r1 - r0 + 1, 0)
-    keep = keep[counts[keep] > 0]
+    tol = 1e-7
+    r0 = np.clip(np.ceil(vs.min(axis=1) - 0.5 - tol), 0, bins).astype(np.int64)
+    r1 = np.clip(np.floor(vs.max(axis=1) - 0.5 + tol), -1, bins - 1).astype(np.int64)
+    rows = np.maximum(r1 - r0 + 1, 0)
+    keep = keep[rows[keep] > 0]
     # edge k runs from vertex k+1 to k+2 (opposite vertex k); the shared edge of two
     # CCW triangles runs in opposite directions, so exactly one of them owns it
     du = np.roll(us, -2, axis=1) - np.roll(us, -1, axis=1)
     dv = np.roll(vs, -2, axis=1) - np.roll(vs, -1, axis=1)
+    ua, va = np.roll(us, -1, axis=1), np.roll(vs, -1, axis=1)  # start vertex of each edge
     owned = (dv > 0) | ((dv == 0) & (du < 0))
     twice_area = np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0])
-    cum = np.cumsum(counts[keep])
-    stops = np.searchsorted(cum, np.arange(_CHUNK, cum[-1] + _CHUNK, _CHUNK)) if cum.size else []
+    span_u = np.ptp(us, axis=1)
+    # batches of whole triangles of about _CHUNK candidates (area plus two per row)
+    cost = np.cumsum(twice_area[keep] / 2 + 2 * rows[keep] + 1)
+    stops = np.searchsorted(cost, np.arange(_CHUNK, cost[-1] + _CHUNK, _CHUNK)) if cost.size else []
     start = 0
     for stop in np.unique(np.append(stops, keep.size)):
         batch = keep[start : max(stop, start + 1)]
         start = max(stop, start + 1)
         if batch.size == 0:
             continue
-        n = counts[batch]
-        tri = np.repeat(batch, n)
-        local = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        col = c0[tri] + local % widths[tri]
-        row = r0[tri] + local // widths[tri]
+        # one entry per (triangle, bin row): the columns between the edge crossings
+        tri = np.repeat(batch, rows[batch])
+        row = r0[tri] + _spans(rows[batch])
+        pv = row + 0.5
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cross = ua[tri] + du[tri] * (pv[:, None] - va[tri]) / dv[tri]  # (N, 3)
+        lo = np.where(dv[tri] < 0, cross, -np.inf).max(axis=1)
+        hi = np.where(dv[tri] > 0, cross, np.inf).min(axis=1)
+        margin = tol * (1.0 + span_u[tri])
+        c0 = np.clip(np.ceil(lo - 0.5 - margin), 0, bins).astype(np.int64)
+        c1 = np.clip(np.floor(hi - 0.5 + margin), -1, bins - 1).astype(np.int64)
+        cols = np.maximum(c1 - c0 + 1, 0)
+        tri, row = np.repeat(tri, cols), np.repeat(row, cols)
+        col = np.repeat(c0, cols) + _spans(cols)
         pu, pv = col + 0.5, row + 0.5
         inside = np.ones(tri.size, dtype=bool)
         for k in range(3):
-            a = (k + 1) % 3
-            # barycentric coordinate of vertex k: cross(edge, p - start) / (2 area)
-            lam = (du[tri, k] * (pv - vs[tri, a]) - dv[tri, k] * (pu - us[tri, a]))
+            # barycentric coordinate of vertex k: cross(edge k, p - its start) / (2 area)
+            lam = du[tri, k] * (pv - va[tri, k]) - dv[tri, k] * (pu - ua[tri, k])
             lam /= twice_area[tri]
             inside &= (lam > _INSIDE_EPS) | ((lam >= -_INSIDE_EPS) & owned[tri, k])
         tri, flat = tri[inside], row[inside] * bins + col[inside]
@@ -222,14 +243,21 @@ def critical_curves(reference: np.ndarray, matching: np.ndarray) -> CriticalCurv
 
     Each mesh triangle is intersected with the plane ``d = 0`` of the third
     coordinate of ``phi = (R, M, d)``, ``d`` the vertexwise determinant of
-    :func:`vertex_determinant`, interpolated linearly over the triangle. A
-    triangle is crossed when it has a vertex with ``d > 0`` and one with
-    ``d < 0``; its segment joins the two zero crossings, each either the
-    linear zero ``t = d_a / (d_a - d_b)`` on an edge with strictly opposite
-    signs or a vertex with ``d = 0`` exactly. Triangles without both signs
-    give none, so, as in :mod:`jacreg.nullset`, plateaus (``d = 0`` over an
-    area) are not outlined. ``R`` and ``M`` are interpolated at the same
-    points, which maps every segment to the data domain.
+    :func:`vertex_determinant`, interpolated linearly over the triangle
+    (marching triangles). A triangle with a vertex of each sign gives the
+    segment between the zeros of ``d`` on its edges: the linear zero
+    ``t = d_a / (d_a - d_b)`` of an edge ``a -> b`` with strictly opposite
+    signs, or a vertex with ``d = 0`` exactly.
+
+    Where ``d`` is exactly zero at vertices (a zero line through grid nodes,
+    or a plateau of ``d = 0`` over an area, e.g. a constant background), the
+    outlines of the sets ``d > 0`` and ``d < 0`` are drawn as well: an edge
+    with ``d = 0`` at both ends bounding a triangle whose third vertex is
+    nonzero is a segment (once, however many triangles share it). So the
+    feature lines enclose every region of one strict sign, whether its
+    neighbour has the other sign or ``d = 0``. Areas of ``d = 0`` contain no
+    segments. ``R`` and ``M`` are interpolated at the same points, which maps
+    every segment to the data domain.
 
     Parameters
     ----------
@@ -254,34 +282,60 @@ def critical_curves(reference: np.ndarray, matching: np.ndarray) -> CriticalCurv
     det = vertex_determinant(ref, mat).ravel()
     tris = mesh_triangles(ref.shape)
     d = det[tris]
-    crossed = np.flatnonzero((d > 0).any(axis=1) & (d < 0).any(axis=1))
-    tris, d = tris[crossed], d[crossed]
     h, w = ref.shape
     # per vertex: x, y, R, M
     attr = np.stack([np.tile(np.arange(w, dtype=np.float64), h),
                      np.repeat(np.arange(h, dtype=np.float64), w), ref.ravel(), mat.ravel()],
-                    axis=-1)[tris]  # (N, 3, 4)
-    nxt = [1, 2, 0]
-    d_b, attr_b = d[:, nxt], attr[:, nxt]
-    strict = d * d_b < 0
-    t = np.divide(d, d - d_b, out=np.zeros_like(d), where=strict)
-    edge_points = attr + t[..., None] * (attr_b - attr)  # on edge k -> k+1
-    candidates = np.concatenate([edge_points, attr], axis=1)  # (N, 6, 4)
-    valid = np.concatenate([strict, d == 0], axis=1)
-    # exactly two candidates are valid per crossed triangle: take them (stable order)
-    pick = np.argsort(~valid, axis=1, kind="stable")[:, :2]
-    points = np.take_along_axis(candidates, pick[..., None], axis=1)  # (N, 2, 4)
+                    axis=-1)
+    positive, negative = d > 0, d < 0
+    # the boundary of {d > 0} in every triangle it crosses, and that of {d < 0} where no
+    # vertex is positive (where one is, both boundaries are the same segment)
+    parts = [_contour(tris, d, positive, attr, positive.any(axis=1)),
+             _contour(tris, d, negative, attr, ~positive.any(axis=1))]
+    points = np.concatenate([p for p, _ in parts])  # (N, 2, 4)
+    ids = np.concatenate([i for _, i in parts])  # (N, 2) vertex id of an end point, else -1
+    on_vertices = (ids >= 0).all(axis=1)
+    keep = ~on_vertices | (ids[:, 0] != ids[:, 1])  # drop points (a triangle touching 0)
+    # an edge with d = 0 at both ends may come from both of its triangles: keep it once
+    pairs = np.sort(ids, axis=1)
+    edge_rows = np.flatnonzero(on_vertices & keep)
+    _, first = np.unique(pairs[edge_rows], axis=0, return_index=True)
+    keep[edge_rows] = False
+    keep[edge_rows[first]] = True
+    points = points[keep]
     return CriticalCurves(points[..., :2].copy(), points[..., 2:].copy())
+
+
+def _contour(
+    tris: np.ndarray, d: np.ndarray, side: np.ndarray, attr: np.ndarray, where: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Boundary segments of the vertex set ``side`` (T, 3) in the triangles ``where`` selects.
+
+    Returns the end points ``(N, 2, 4)`` (x, y, R, M), linearly interpolated at
+    the zero of ``d`` on each of the two edges that change class, and the
+    vertex id of an end point that is a vertex (``d = 0`` there), else -1.
+    """
+    active = np.flatnonzero(where & side.any(axis=1) & ~side.all(axis=1))
+    tri, d, side = tris[active], d[active], side[active]
+    nxt = [1, 2, 0]
+    d_b = d[:, nxt]
+    crossed = side != side[:, nxt]  # edge k -> k+1; exactly two per active triangle
+    t = np.divide(d, d - d_b, out=np.zeros_like(d), where=crossed)
+    pick = np.argsort(~crossed, axis=1, kind="stable")[:, :2]
+    a = np.take_along_axis(tri, pick, axis=1)
+    b = np.take_along_axis(tri[:, nxt], pick, axis=1)
+    t = np.take_along_axis(t, pick, axis=1)
+    points = attr[a] + t[..., None] * (attr[b] - attr[a])
+    ids = np.where(t == 0, a, np.where(t == 1, b, -1))
+    return points, ids
 
 
 def _csp_colormap():
     from matplotlib.colors import LinearSegmentedColormap
 
-    cmap = LinearSegmentedColormap.from_list(
+    return LinearSegmentedColormap.from_list(
         "csp_magenta", ["#fbe3f6", "#f27fd8", "#d100a8", "#7a0068", "#2b0026"]
-    )
-    cmap.set_bad("white")
-    return cmap
+    ).with_extremes(bad="white")
 
 
 def plot_csp(
@@ -342,8 +396,8 @@ def plot_csp(
     classes = np.sign(det)
     ax_d.imshow(classes, cmap=plots.SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
     ax_d.set_title("(f) Jacobian sign: negative red, zero green, positive blue", fontsize=9)
-    for ax in (ax_fr, ax_fm, ax_d):
-        ax.add_collection(LineCollection(curves.spatial, colors=line_color, linewidths=width))
+    for ax, colour in ((ax_fr, line_color), (ax_fm, line_color), (ax_d, "#ffdd00")):
+        ax.add_collection(LineCollection(curves.spatial, colors=colour, linewidths=width))
     for ax in (ax_r, ax_m, ax_fr, ax_fm, ax_d):
         ax.set_xlim(-0.5, w - 0.5)
         ax.set_ylim(h - 0.5, -0.5)

@@ -113,10 +113,11 @@ def node_features(matching: np.ndarray, config: OptimizeConfig) -> NodeFeatures:
 
 def sample(fields: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """Bilinear samples of a ``(H, W, C)`` field at ``(H, W, 2)`` positions (x, y)."""
+    # a two-channel float map is what remap reads natively: no copies of x and y
     return cv2.remap(
         fields,
-        positions[..., 0],
-        positions[..., 1],
+        np.ascontiguousarray(positions, dtype=np.float32),
+        None,
         interpolation=cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REPLICATE,
     )
@@ -133,8 +134,7 @@ def evaluate(
     The descent direction is ``-∇_p c / |∇_p c|`` (zero where the gradient is ~0),
     so that the RK4 step length ``h`` is a length in pixels (METHOD section 3).
     """
-    jet = sample(fields.jet, positions)
-    g_x, g_y, gxx, gxy, gyx, gyy = (jet[..., i] for i in range(6))
+    g_x, g_y, gxx, gxy, gyx, gyy = cv2.split(sample(fields.jet, positions))
     m_x, m_y = nodes.m_x, nodes.m_y
     det = g_x * m_y - g_y * m_x
     if config.objective in DETERMINANT_OBJECTIVES:
@@ -149,20 +149,22 @@ def evaluate(
         grad_y = -2.0 * dot * (gxy * m_x + gyy * m_y)
     free = None
     if config.intensity_weight > 0 or config.plateau_threshold > 0:
-        plain = sample(fields.plain, positions)
+        value, ref_x, ref_y, ref_norm = cv2.split(sample(fields.plain, positions))
         if config.intensity_weight > 0:
-            residual = plain[..., 0] - nodes.value
-            cost = cost + config.intensity_weight * residual * residual
-            grad_x = grad_x + 2.0 * config.intensity_weight * residual * plain[..., 1]
-            grad_y = grad_y + 2.0 * config.intensity_weight * residual * plain[..., 2]
+            weight = np.float32(config.intensity_weight)
+            residual = value - nodes.value
+            cost = cost + weight * residual * residual
+            grad_x = grad_x + 2 * weight * residual * ref_x
+            grad_y = grad_y + 2 * weight * residual * ref_y
         if config.plateau_threshold > 0:
-            free = (plain[..., 3] < config.plateau_threshold) | (
+            free = (ref_norm < config.plateau_threshold) | (
                 nodes.grad_norm < config.plateau_threshold
             )
     norm = np.sqrt(grad_x * grad_x + grad_y * grad_y)
     tiny = np.float32(1e-12)
-    scale = np.where(norm > tiny, -1.0 / np.maximum(norm, tiny), 0.0).astype(np.float32)
-    direction = np.stack([grad_x * scale, grad_y * scale], axis=-1)
+    scale = np.float32(-1.0) / np.maximum(norm, tiny)
+    scale[norm <= tiny] = 0
+    direction = cv2.merge([grad_x * scale, grad_y * scale])
     if free is not None:
         direction[free] = 0.0
     return Evaluation(det=det, cost=cost, direction=direction, free=free)

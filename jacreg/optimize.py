@@ -13,8 +13,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
-from scipy import ndimage
 
 from .config import OptimizeConfig, StopConfig
 from .jacobian import Evaluation, NodeFeatures, ReferenceFields, evaluate
@@ -24,9 +24,7 @@ from .nullset import (
     count_crossings,
     crossing_fraction,
     decompose,
-    inside,
     label_regions,
-    shifted,
     sign_classes,
 )
 
@@ -72,22 +70,41 @@ def gradient_step(
     return (weight * h)[..., None] * rk4
 
 
-def _coupling(
-    classes: np.ndarray | None, dy: int, dx: int, valid: np.ndarray
-) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Which nodes are coupled to their neighbour at (dy, dx), and which see a boundary.
+class _Padded:
+    """Arrays padded by one node on each side, so that a neighbour is a slice view.
 
-    Returns ``coupled`` (same class), ``crossed`` (opposite signs: boundary node at
-    the zero crossing) and ``edge_of_zero`` (a signed node next to a near-zero one:
-    the boundary node sits on the near-zero node itself).
+    ``view(a, dy, dx)`` is ``a[i + dy, j + dx]`` for every node; outside the mesh
+    it reads the padding (edge-replicated), which the callers mask out.
     """
-    if classes is None:
-        return valid, None, None
-    neighbour = shifted(classes, dy, dx)
-    coupled = valid & (classes == neighbour)
-    crossed = valid & (classes.astype(np.int16) * neighbour < 0)
-    edge_of_zero = valid & (neighbour == 0) & (classes != 0)
-    return coupled, crossed, edge_of_zero
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.h, self.w = shape
+
+    @staticmethod
+    def pad(array: np.ndarray) -> np.ndarray:
+        return np.pad(array, [(1, 1), (1, 1)] + [(0, 0)] * (array.ndim - 2), mode="edge")
+
+    def view(self, padded: np.ndarray, dy: int, dx: int) -> np.ndarray:
+        return padded[1 + dy : 1 + dy + self.h, 1 + dx : 1 + dx + self.w]
+
+
+def _distance(ax, ay, bx, by) -> np.ndarray:
+    dx = ax - bx
+    dy = ay - by
+    return np.sqrt(dx * dx + dy * dy)
+
+
+def _clear_border(weight: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """Zero the weights of nodes whose (dy, dx) neighbour lies outside the mesh."""
+    if dy == 1:
+        weight[-1, :] = 0
+    elif dy == -1:
+        weight[0, :] = 0
+    if dx == 1:
+        weight[:, -1] = 0
+    elif dx == -1:
+        weight[:, 0] = 0
+    return weight
 
 
 def neighbour_term(
@@ -101,78 +118,103 @@ def neighbour_term(
     """Regularization ``r_k`` over the 8 neighbours (METHOD sections 3 and 4).
 
     ``neighbour-average``: ``r_k = sum w_n g_n / sum w_n`` with
-    ``w_n = w_dist + w_info``; ``spring``: ``r_k`` pulls the node's displacement
+    ``w_n = w_dist + w_info``, ``w_dist = 1 / |p_n - p_k|`` and
+    ``w_info = |gM_n| / |d_n|``; ``spring``: ``r_k`` pulls the node's displacement
     toward the mean displacement of its coupled neighbours. In the local modes
     a neighbour across the nullset is replaced by its boundary node (weight
-    ``w_dist`` to the crossing, zero velocity), so regions do not interact.
+    ``w_dist`` to the crossing, zero velocity), so regions do not interact;
+    a signed node next to a near-zero one sees the boundary on that node.
     """
     reg = config.regularization
     shape = step.shape[:2]
-    classes = decomposition.classes if decomposition is not None else None
-    numerator = np.zeros_like(step)
-    denominator = np.zeros(shape, dtype=np.float32)
-    if reg.kind == "spring":
-        displacement = positions - _grid_like(positions)
+    grid = _Padded(shape)
+    px, py = positions[..., 0].copy(), positions[..., 1].copy()
+    pad_px, pad_py = grid.pad(px), grid.pad(py)
+    spring = reg.kind == "spring"
+    if spring:
+        ident = identity_positions(shape)
+        carried = [px - ident[..., 0], py - ident[..., 1]]
     else:
-        info = nodes.grad_norm / np.maximum(current.cost, np.float32(max(config.damping, 1e-12)))
+        carried = [step[..., 0].copy(), step[..., 1].copy()]
+    pad_carried = [grid.pad(c) for c in carried]
+    if not spring and reg.information:
+        floor = np.float32(max(config.damping, 1e-12))
+        info = nodes.grad_norm / np.maximum(current.cost, floor)
         if current.free is not None:
-            info = np.where(current.free, np.float32(0.0), info)
+            info[current.free] = 0
+        pad_info = grid.pad(info.astype(np.float32))
+    if decomposition is not None:
+        classes = decomposition.classes
+        pad_classes = grid.pad(classes)
+        frozen_x = decomposition.positions[..., 0]
+        frozen_y = decomposition.positions[..., 1]
+        pad_fx, pad_fy = grid.pad(frozen_x), grid.pad(frozen_y)
+        pad_det = grid.pad(decomposition.det)
+    num_x = np.zeros(shape, np.float32)
+    num_y = np.zeros(shape, np.float32)
+    denominator = np.zeros(shape, np.float32)
     for dy, dx in OFFSETS:
-        valid = inside(shape, dy, dx)
-        coupled, crossed, edge_of_zero = _coupling(classes, dy, dx, valid)
-        pos_n = shifted(positions, dy, dx)
-        if reg.kind == "spring":
-            weight = coupled.astype(np.float32)
-            numerator += weight[..., None] * shifted(displacement, dy, dx)
-            denominator += weight
-            continue
-        weight = np.zeros(shape, dtype=np.float32)
-        if reg.distance:
-            gap = np.linalg.norm(pos_n - positions, axis=-1)
-            weight += 1.0 / np.maximum(gap, np.float32(DIST_EPS))
-        if reg.information:
-            weight += shifted(info, dy, dx)
-        weight = np.where(coupled, weight, np.float32(0.0))
-        numerator += weight[..., None] * shifted(step, dy, dx)
-        denominator += weight
+        if spring:
+            weight = np.ones(shape, np.float32)
+        else:
+            weight = np.zeros(shape, np.float32)
+            if reg.distance:
+                gap = _distance(grid.view(pad_px, dy, dx), grid.view(pad_py, dy, dx), px, py)
+                weight += 1.0 / np.maximum(gap, np.float32(DIST_EPS))
+            if reg.information:
+                weight += grid.view(pad_info, dy, dx)
+        _clear_border(weight, dy, dx)
         if decomposition is not None:
-            denominator += _boundary_weight(decomposition, positions, dy, dx, crossed, edge_of_zero)
-    if reg.kind == "spring":
-        mean = np.divide(numerator, denominator[..., None], out=np.zeros_like(numerator),
-                         where=denominator[..., None] > 0)
-        term = np.float32(reg.spring_stiffness) * (mean - displacement)
-        return np.where((denominator > 0)[..., None], term, np.float32(0.0))
-    return np.divide(numerator, denominator[..., None], out=np.zeros_like(numerator),
-                     where=denominator[..., None] > 0)
+            neighbour = grid.view(pad_classes, dy, dx)
+            boundary = _boundary_weight(
+                classes, neighbour, decomposition.det, grid.view(pad_det, dy, dx),
+                frozen_x, frozen_y, grid.view(pad_fx, dy, dx), grid.view(pad_fy, dy, dx),
+                px, py,
+            )
+            weight[classes != neighbour] = 0
+            if not spring:
+                denominator += _clear_border(boundary, dy, dx)
+        num_x += weight * grid.view(pad_carried[0], dy, dx)
+        num_y += weight * grid.view(pad_carried[1], dy, dx)
+        denominator += weight
+    safe = np.where(denominator > 0, denominator, np.float32(1.0))
+    mean_x, mean_y = num_x / safe, num_y / safe
+    if spring:
+        stiffness = np.float32(reg.spring_stiffness)
+        mean_x = np.where(denominator > 0, stiffness * (mean_x - carried[0]), 0)
+        mean_y = np.where(denominator > 0, stiffness * (mean_y - carried[1]), 0)
+    return np.stack([mean_x, mean_y], axis=-1).astype(np.float32, copy=False)
 
 
-def _boundary_weight(
-    decomposition: Decomposition,
-    positions: np.ndarray,
-    dy: int,
-    dx: int,
-    crossed: np.ndarray,
-    edge_of_zero: np.ndarray,
-) -> np.ndarray:
-    """Distance weight of the boundary nodes between each node and its (dy, dx) neighbour."""
-    frozen = decomposition.positions
-    t = crossing_fraction(decomposition.det, shifted(decomposition.det, dy, dx))
-    t = np.where(edge_of_zero, np.float32(1.0), t).astype(np.float32)
-    boundary = frozen + t[..., None] * (shifted(frozen, dy, dx) - frozen)
-    gap = np.linalg.norm(boundary - positions, axis=-1)
-    weight = 1.0 / np.maximum(gap, np.float32(DIST_EPS))
-    return np.where(crossed | edge_of_zero, weight, np.float32(0.0)).astype(np.float32)
+def _boundary_weight(classes, neighbour, det_k, det_n, fx, fy, fnx, fny, px, py) -> np.ndarray:
+    """Distance weight of the boundary node between each node and one neighbour.
 
-
-def _grid_like(positions: np.ndarray) -> np.ndarray:
-    return identity_positions(positions.shape[:2])
+    Opposite signs: the node sits at the linear zero crossing of the frozen
+    determinants between the frozen positions. A signed node next to a
+    near-zero one: the boundary is the near-zero node. Elsewhere 0. Only the
+    few nodes next to the nullset are computed.
+    """
+    crossed = classes.astype(np.int16) * neighbour < 0
+    edge_of_zero = (neighbour == 0) & (classes != 0)
+    weight = np.zeros(classes.shape, np.float32)
+    where = np.nonzero(crossed | edge_of_zero)
+    if where[0].size == 0:
+        return weight
+    t = crossing_fraction(det_k[where], det_n[where]).astype(np.float32)
+    t[edge_of_zero[where]] = 1.0
+    bx = fx[where] + t * (fnx[where] - fx[where])
+    by = fy[where] + t * (fny[where] - fy[where])
+    gap = _distance(bx, by, px[where], py[where])
+    weight[where] = 1.0 / np.maximum(gap, np.float32(DIST_EPS))
+    return weight
 
 
 def smooth_field(vectors: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian smoothing of a ``(H, W, 2)`` field, each component, border replicated."""
     if sigma <= 0:
         return vectors
-    return ndimage.gaussian_filter(vectors, sigma=(sigma, sigma, 0), mode="nearest")
+    return cv2.GaussianBlur(vectors, (0, 0), sigmaX=sigma, sigmaY=sigma,
+                            borderType=cv2.BORDER_REPLICATE)
 
 
 def triangle_areas(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -181,17 +223,13 @@ def triangle_areas(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Cell corners a=(i, j), b=(i, j+1), c=(i+1, j+1), e=(i+1, j); triangles
     (a, b, c) and (a, c, e). Both are positive for the undeformed mesh.
     """
-    a = positions[:-1, :-1]
-    b = positions[:-1, 1:]
-    c = positions[1:, 1:]
-    e = positions[1:, :-1]
-
-    def cross(u, v, w):
-        return (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1]) - (v[..., 1] - u[..., 1]) * (
-            w[..., 0] - u[..., 0]
-        )
-
-    return cross(a, b, c), cross(a, c, e)
+    x = np.ascontiguousarray(positions[..., 0])
+    y = np.ascontiguousarray(positions[..., 1])
+    # edge vectors from corner a
+    abx, aby = x[:-1, 1:] - x[:-1, :-1], y[:-1, 1:] - y[:-1, :-1]
+    acx, acy = x[1:, 1:] - x[:-1, :-1], y[1:, 1:] - y[:-1, :-1]
+    aex, aey = x[1:, :-1] - x[:-1, :-1], y[1:, :-1] - y[:-1, :-1]
+    return abx * acy - aby * acx, acx * aey - acy * aex
 
 
 def _nodes_of(upper: np.ndarray, lower: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -231,6 +269,37 @@ def fold_fraction(positions: np.ndarray) -> float:
     """Share of mesh triangles whose orientation is flipped (area <= 0)."""
     upper, lower = triangle_areas(positions)
     return float((np.count_nonzero(upper <= 0) + np.count_nonzero(lower <= 0)) / (2 * upper.size))
+
+
+def node_velocity(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    positions: np.ndarray,
+    current: Evaluation,
+    config: OptimizeConfig,
+    decomposition: Decomposition | None,
+    grid: np.ndarray | None = None,
+) -> np.ndarray:
+    """The velocity ``v = g + lambda r`` of every node for one iteration.
+
+    Then, as configured: Gaussian smoothing of the velocity (fluid) and of the
+    resulting displacement (elastic), and the fold guard. ``decomposition`` is
+    None in global mode; otherwise neighbours across the nullset are decoupled.
+    """
+    reg = config.regularization
+    step = gradient_step(fields, nodes, positions, current, config)
+    velocity = step
+    if reg.weight > 0 and reg.kind != "gaussian":
+        term = neighbour_term(step, positions, current, nodes, config, decomposition)
+        velocity = step + np.float32(reg.weight) * term
+    velocity = smooth_field(velocity, reg.fluid_sigma)
+    if reg.elastic_sigma > 0:
+        grid = identity_positions(positions.shape[:2]) if grid is None else grid
+        target = grid + smooth_field(positions + velocity - grid, reg.elastic_sigma)
+        velocity = target - positions
+    if config.fold_guard:
+        velocity = fold_guard(positions, velocity)
+    return velocity
 
 
 # ---------------------------------------------------------------------------
@@ -349,7 +418,6 @@ def run_cycle(
     """
     import time
 
-    reg = config.regularization
     grid = identity_positions(positions.shape[:2])
     positions = positions.astype(np.float32, copy=True)
     current = evaluate(fields, nodes, positions, config)
@@ -367,18 +435,8 @@ def run_cycle(
         iteration += 1
         if mode == "local-non-rigid" and iteration > 1:
             decomposition = decompose(current.det, positions, config.near_zero)
-        step = gradient_step(fields, nodes, positions, current, config)
-        velocity = step
-        if reg.weight > 0 and reg.kind != "gaussian":
-            term = neighbour_term(step, positions, current, nodes, config,
-                                  decomposition if local else None)
-            velocity = step + np.float32(reg.weight) * term
-        velocity = smooth_field(velocity, reg.fluid_sigma)
-        if reg.elastic_sigma > 0:
-            target = grid + smooth_field(positions + velocity - grid, reg.elastic_sigma)
-            velocity = target - positions
-        if config.fold_guard:
-            velocity = fold_guard(positions, velocity)
+        velocity = node_velocity(fields, nodes, positions, current, config,
+                                 decomposition if local else None, grid)
         positions = positions + velocity
         current = evaluate(fields, nodes, positions, config)
         mean_step = float(np.mean(np.linalg.norm(velocity, axis=-1)))

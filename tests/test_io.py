@@ -44,7 +44,8 @@ def test_bad_arrays_are_refused(array, message):
 
 def test_mismatched_sizes_are_refused():
     with pytest.raises(ImageError, match="differ in size"):
-        check_pair(np.random.rand(8, 8), np.random.rand(8, 9))
+        rng = np.random.default_rng(0)
+        check_pair(rng.random((8, 8)), rng.random((8, 9)))
 
 
 def test_missing_and_unreadable_files(tmp_path):

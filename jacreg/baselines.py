@@ -1,0 +1,285 @@
+"""Established registration methods run beside the Jacobian method (``method:`` key).
+
+Every baseline returns a dense displacement ``u`` (float32, ``(H, W, 2)``, (dx, dy) in
+pixels) in the reference frame with the project's convention
+
+    reference(x) = matching(x + u(x)),
+
+i.e. ``cv2.remap(matching, gx + u_x, gy + u_y, cv2.INTER_LINEAR)`` approximates the
+reference. :func:`register_baseline` wraps that field into the same
+:class:`~jacreg.schedule.RegistrationResult` a Jacobian run returns, so ``jacreg run``
+writes the same files (warped image, field, mesh, ``metrics.json``).
+
+Preprocessing
+-------------
+The baselines see the raw pair (float on [0, 1], 8-bit for OpenCV), not the
+Perona–Malik / blur preprocessing of the config: that noise handling and its blur
+schedule belong to the Jacobian method, while each baseline brings its own
+pyramid and smoothing. ``reference_pre`` and ``matching_pre`` of the result are the
+raw images accordingly.
+
+Methods and their fixed settings
+--------------------------------
+``opencv-dis``
+    ``cv2.DISOpticalFlow`` with ``DISOPTICAL_FLOW_PRESET_MEDIUM`` on 8-bit images.
+``opencv-farneback``
+    ``cv2.calcOpticalFlowFarneback`` with pyramid scale 0.5, as many levels as keep the
+    coarsest side >= 16 px (at most 4), window 9 px, 5 iterations per level, polynomial
+    neighbourhood 5 px with sigma 1.1, no Gaussian window (see :data:`FARNEBACK`):
+    a window of 9 px still holds structure in 32 px images.
+``simpleitk-demons``
+    SimpleITK's ``FastSymmetricForcesDemonsRegistrationFilter`` over a pyramid of shrink
+    factors 4, 2, 1 (levels whose side would fall below 16 px are left out), 100
+    iterations per level, the displacement field smoothed by a Gaussian of 1.5 px at
+    every level (see :data:`DEMONS`). Its output field maps points of the fixed image
+    (the reference) into the moving image (the matching), which is the convention above.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .config import RunConfig
+from .errors import MissingExtraError
+from .io import to_uint8
+from .jacobian import determinant_map, image_gradient
+from .nullset import count_crossings, label_regions, sign_classes
+from .optimize import identity_positions
+from .render import Rendering
+from .schedule import CycleSummary, RegistrationResult, compute_metrics
+
+#: Settings of ``cv2.calcOpticalFlowFarneback`` (``levels`` is chosen per image size).
+FARNEBACK = {"pyr_scale": 0.5, "winsize": 9, "iterations": 5, "poly_n": 5, "poly_sigma": 1.1,
+             "max_levels": 4, "min_side": 16}
+
+#: Settings of the multi-resolution fast symmetric forces demons.
+DEMONS = {"factors": (4, 2, 1), "iterations": 100, "sigma_px": 1.5, "min_side": 16}
+
+#: Fixed-point iterations of :func:`invert_field`.
+INVERSION_ITERATIONS = 20
+
+
+@dataclass(frozen=True)
+class Flow:
+    """What a baseline solver produced.
+
+    Attributes
+    ----------
+    field : ndarray, shape (H, W, 2), float32
+        Displacement (dx, dy) with ``reference(x) = matching(x + field(x))``.
+    iterations : int
+        The solver's own iteration count (0 where it has none to report).
+    time_s : float
+        Time spent in the solver, seconds.
+    """
+
+    field: np.ndarray
+    iterations: int
+    time_s: float
+
+
+def pyramid_levels(shape: tuple[int, int], min_side: int, max_levels: int) -> int:
+    """Pyramid levels (halving) that keep the coarsest side at least ``min_side`` px."""
+    levels = int(np.floor(np.log2(max(min(shape) / min_side, 1.0)))) + 1
+    return int(np.clip(levels, 1, max_levels))
+
+
+def dis_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
+    """OpenCV DIS optical flow (medium preset) from the reference to the matching image."""
+    started = time.perf_counter()
+    solver = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    flow = solver.calc(to_uint8(reference), to_uint8(matching), None)
+    return Flow(flow.astype(np.float32), 0, time.perf_counter() - started)
+
+
+def farneback_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
+    """OpenCV Farnebäck optical flow with the settings of :data:`FARNEBACK`."""
+    started = time.perf_counter()
+    p = FARNEBACK
+    levels = pyramid_levels(reference.shape, p["min_side"], p["max_levels"])
+    flow = cv2.calcOpticalFlowFarneback(
+        to_uint8(reference), to_uint8(matching), None, p["pyr_scale"], levels, p["winsize"],
+        p["iterations"], p["poly_n"], p["poly_sigma"], 0,
+    )
+    return Flow(flow.astype(np.float32), 0, time.perf_counter() - started)
+
+
+def _simpleitk():
+    try:
+        import SimpleITK as sitk
+    except ImportError:
+        raise MissingExtraError(
+            "method simpleitk-demons needs SimpleITK: pip install 'jacreg[baselines]'"
+        ) from None
+    return sitk
+
+
+def demons_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
+    """Multi-resolution fast symmetric forces demons (SimpleITK), settings :data:`DEMONS`.
+
+    Each level bins the pair by its shrink factor (``BinShrink`` averages, keeping the
+    physical frame), runs the demons from the previous level's field resampled onto
+    its grid, and smooths the displacement by ``sigma_px`` pixels of that level. With
+    unit spacing and zero origin the physical field is the pixel field.
+    """
+    sitk = _simpleitk()
+    started = time.perf_counter()
+    p = DEMONS
+    fixed_full = sitk.GetImageFromArray(np.asarray(reference, dtype=np.float64))
+    moving_full = sitk.GetImageFromArray(np.asarray(matching, dtype=np.float64))
+    factors = [f for f in p["factors"] if min(reference.shape) // f >= p["min_side"]] or [1]
+    if factors[-1] != 1:
+        factors.append(1)
+    field = None
+    iterations = 0
+    for factor in factors:
+        fixed = sitk.BinShrink(fixed_full, [factor, factor])
+        moving = sitk.BinShrink(moving_full, [factor, factor])
+        if field is None:
+            field = sitk.Image(fixed.GetSize(), sitk.sitkVectorFloat64, 2)
+            field.CopyInformation(fixed)
+        else:
+            field = sitk.Resample(field, fixed, sitk.Transform(), sitk.sitkLinear, 0.0,
+                                  field.GetPixelID(), True)
+        solver = sitk.FastSymmetricForcesDemonsRegistrationFilter()
+        solver.SetNumberOfIterations(p["iterations"])
+        solver.SetSmoothDisplacementField(True)
+        solver.SetStandardDeviations(p["sigma_px"] * factor)
+        field = solver.Execute(fixed, moving, field)
+        iterations += int(solver.GetElapsedIterations())
+    out = sitk.GetArrayFromImage(field).astype(np.float32)
+    return Flow(out, iterations, time.perf_counter() - started)
+
+
+#: Solver of each ``method:`` value other than ``jacobian``.
+SOLVERS: dict[str, Callable[[np.ndarray, np.ndarray], Flow]] = {
+    "opencv-dis": dis_flow,
+    "opencv-farneback": farneback_flow,
+    "simpleitk-demons": demons_flow,
+}
+
+
+def warp(matching: np.ndarray, field: np.ndarray) -> np.ndarray:
+    """``matching`` resampled at ``x + field(x)`` (bilinear, border replicated)."""
+    grid = identity_positions(matching.shape)
+    maps = grid + field.astype(np.float32)
+    return cv2.remap(np.asarray(matching, dtype=np.float64), maps[..., 0], maps[..., 1],
+                     interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def invert_field(field: np.ndarray, iterations: int = INVERSION_ITERATIONS) -> np.ndarray:
+    """Mesh node positions of the forward map: where each matching pixel lands.
+
+    The node of matching pixel ``y`` sits at the reference point ``p`` with
+    ``p + field(p) = y``, found by the fixed-point iteration ``p <- y - field(p)``
+    (``field`` sampled bilinearly, border replicated); it converges where the
+    field's gradient is small (``|grad u| < 1``), i.e. for an invertible smooth map.
+
+    Parameters
+    ----------
+    field : ndarray, shape (H, W, 2)
+        Displacement (dx, dy) in the reference frame.
+    iterations : int
+        Fixed-point iterations.
+
+    Returns
+    -------
+    ndarray, shape (H, W, 2), float32
+        Node positions (x, y), the ``final`` of a :class:`~jacreg.schedule.RegistrationResult`.
+    """
+    field = np.ascontiguousarray(field, dtype=np.float32)
+    grid = identity_positions(field.shape[:2])
+    positions = grid - field
+    for _ in range(iterations):
+        sampled = cv2.remap(field, positions[..., 0], positions[..., 1],
+                            interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        positions = grid - sampled
+    return positions
+
+
+def history_row(iteration: int, det: np.ndarray, mean_step: float,
+                near_zero: float) -> dict[str, Any]:
+    """One ``sad.csv`` row from a determinant map on the pixel grid."""
+    classes = sign_classes(det, near_zero)
+    abs_det = np.abs(det)
+    return {
+        "cycle": 0, "blur": 0, "iteration": iteration, "total_iteration": iteration,
+        "sad": float(abs_det.sum()), "md": float(np.median(det)), "mad": float(np.median(abs_det)),
+        "cost": float(abs_det.sum()), "mean_step": mean_step,
+        "regions": label_regions(classes)[1], "crossings": count_crossings(classes),
+    }
+
+
+def register_baseline(
+    reference: np.ndarray,
+    matching: np.ndarray,
+    config: RunConfig,
+    *,
+    ground_truth: np.ndarray | None = None,
+    started: float | None = None,
+) -> RegistrationResult:
+    """Register with the baseline named by ``config.method``.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W), float64 on [0, 1]
+        The validated raw pair (see the module notes on preprocessing).
+    config : RunConfig
+        ``config.method`` selects the baseline; the Jacobian sections are not used.
+    ground_truth : ndarray, shape (H, W, 2), optional
+        Known field; adds the EPE metrics.
+    started : float, optional
+        ``time.perf_counter()`` at the start of the call, for ``wall_time_s``.
+
+    Returns
+    -------
+    RegistrationResult
+        With ``decompositions`` empty, one :class:`~jacreg.schedule.CycleSummary`
+        (stop reason = the method's name), and a two-row history: the determinant
+        map of the pair before (iteration 0) and after (iteration 1) registration.
+    """
+    started = time.perf_counter() if started is None else started
+    if config.method not in SOLVERS:
+        raise ValueError(f"not a baseline method: {config.method!r}; one of {', '.join(SOLVERS)}")
+    flow = SOLVERS[config.method](reference, matching)
+    warped = warp(matching, flow.field)
+    original = identity_positions(reference.shape)
+    final = invert_field(flow.field)
+    ref_grad = image_gradient(reference)
+    det_initial = determinant_map(ref_grad, image_gradient(matching))
+    det_final = determinant_map(ref_grad, image_gradient(warped))
+    step = float(np.linalg.norm(final - original, axis=-1).mean())
+    near_zero = config.optimize.near_zero
+    result = RegistrationResult(
+        config=config,
+        reference=reference,
+        matching=matching,
+        reference_pre=reference,
+        matching_pre=matching,
+        original=original,
+        final=final,
+        cycle_positions=[final],
+        cycles=[CycleSummary(0, flow.iterations, config.method, flow.time_s)],
+        history=[history_row(0, det_initial, 0.0, near_zero),
+                 history_row(1, det_final, step, near_zero)],
+        rendering=Rendering(warped=warped, field=flow.field,
+                            covered=np.ones(reference.shape, dtype=bool)),
+        det_initial=det_initial,
+        det_final=det_final,
+        decompositions=[],
+    )
+    result.metrics = compute_metrics(
+        result,
+        sad=(float(np.abs(det_initial).sum()), float(np.abs(det_final).sum())),
+        cost=None,
+        ground_truth=ground_truth,
+        wall_time_s=time.perf_counter() - started,
+    )
+    result.metrics["optimize_time_s"] = flow.time_s
+    return result
