@@ -372,3 +372,20 @@ def blur_schedule(config: RunConfig) -> list[int]:
     step = ms.step or max(1, top // 8)
     counts = list(range(top, 0, -step))
     return counts + [0]
+
+
+def reference_rows(
+    model: type[BaseModel] = RunConfig, prefix: str = ""
+) -> list[tuple[str, str, str]]:
+    """``(dotted key, default, description)`` for every leaf key, for the README's table."""
+    rows = []
+    for name, info in model.model_fields.items():
+        sub = info.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            rows.extend(reference_rows(sub, f"{prefix}{name}."))
+            continue
+        default = info.get_default(call_default_factory=True)
+        rows.append((f"{prefix}{name}", yaml.safe_dump(default).strip().removesuffix("..."
+                                                                                    ).strip(),
+                     (info.description or "").replace("|", "\\|")))
+    return rows

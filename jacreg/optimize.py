@@ -243,26 +243,52 @@ def _nodes_of(upper: np.ndarray, lower: np.ndarray, shape: tuple[int, int]) -> n
     return nodes
 
 
+def _cell_areas(x: np.ndarray, y: np.ndarray, rows: np.ndarray, cols: np.ndarray):
+    """Signed areas (x2) of both triangles of the cells ``(rows, cols)`` only."""
+    ax, ay = x[rows, cols], y[rows, cols]
+    abx, aby = x[rows, cols + 1] - ax, y[rows, cols + 1] - ay
+    acx, acy = x[rows + 1, cols + 1] - ax, y[rows + 1, cols + 1] - ay
+    aex, aey = x[rows + 1, cols] - ax, y[rows + 1, cols] - ay
+    return abx * acy - aby * acx, acx * aey - acy * aex
+
+
 def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     """Shorten the steps that would flip a mesh triangle (METHOD section 3).
 
     A node at a corner of a triangle that the step would flip has its step
     halved, up to four times, then set to zero; only triangles positive before
     the step count, so a mesh that is folded already cannot stall the loop.
+    After the first whole-mesh check only the cells around shortened nodes are
+    checked again: the other triangles did not change.
     """
-    before_upper, before_lower = triangle_areas(positions)
-    ok_upper, ok_lower = before_upper > 0, before_lower > 0
-    velocity = velocity.copy()
     shape = positions.shape[:2]
+    ok_upper, ok_lower = (area > 0 for area in triangle_areas(positions))
+    upper, lower = triangle_areas(positions + velocity)
+    offenders = _nodes_of(ok_upper & (upper <= 0), ok_lower & (lower <= 0), shape)
+    if not offenders.any():
+        return velocity
+    x = np.ascontiguousarray(positions[..., 0])
+    y = np.ascontiguousarray(positions[..., 1])
+    vx = velocity[..., 0].copy()
+    vy = velocity[..., 1].copy()
     attempt = 0
-    while True:
-        upper, lower = triangle_areas(positions + velocity)
-        offenders = _nodes_of(ok_upper & (upper <= 0), ok_lower & (lower <= 0), shape)
-        if not offenders.any():
-            return velocity
+    while offenders.any():
         factor = np.float32(0.5) if attempt < FOLD_HALVINGS else np.float32(0.0)
-        velocity[offenders] *= factor
+        vx[offenders] *= factor
+        vy[offenders] *= factor
         attempt += 1
+        # the cells having a shortened node as a corner
+        touched = offenders[:-1, :-1] | offenders[:-1, 1:] | offenders[1:, :-1] | offenders[1:, 1:]
+        rows, cols = np.nonzero(touched)
+        up, low = _cell_areas(x + vx, y + vy, rows, cols)
+        flip_up = ok_upper[rows, cols] & (up <= 0)
+        flip_low = ok_lower[rows, cols] & (low <= 0)
+        offenders = np.zeros(shape, dtype=bool)
+        for flags, corners in ((flip_up | flip_low, ((0, 0), (1, 1))), (flip_up, ((0, 1),)),
+                               (flip_low, ((1, 0),))):
+            for dr, dc in corners:
+                offenders[rows[flags] + dr, cols[flags] + dc] = True
+    return np.stack([vx, vy], axis=-1)
 
 
 def fold_fraction(positions: np.ndarray) -> float:

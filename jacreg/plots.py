@@ -51,19 +51,33 @@ def plot_grid(path: Path, reference: np.ndarray, positions: np.ndarray,
     _save(fig, path)
 
 
-def plot_sign_classes(path: Path, panels: Sequence[tuple[str, np.ndarray, np.ndarray]]) -> None:
-    """Sign classes (-1 red, 0 green, +1 blue) with crossing points, one panel each.
+def plot_sign_classes(
+    path: Path, panels: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray]]
+) -> None:
+    """Sign classes (-1 red, 0 green, +1 blue) at the node positions, with crossing points.
 
-    ``panels`` holds ``(title, classes (H, W), crossings (N, 2))``.
+    ``panels`` holds ``(title, positions (H, W, 2), classes (H, W), crossings (N, 2))``;
+    each node is drawn as a pixel-sized square where it sits, so a deformed
+    mesh shows its classes in the reference frame.
     """
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.4), squeeze=False)
-    for ax, (title, classes, crossings) in zip(axes[0], panels, strict=True):
-        ax.imshow(classes, cmap=SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.6), squeeze=False)
+    for ax, (title, positions, classes, crossings) in zip(axes[0], panels, strict=True):
+        h, w = classes.shape
+        ax.set_xlim(-0.5, w - 0.5)
+        ax.set_ylim(h - 0.5, -0.5)
+        ax.set_aspect("equal")
+        # marker size in points^2 so that one node covers about one pixel
+        side = ax.get_window_extent().width / w * 72.0 / fig.dpi
+        ax.scatter(positions[..., 0].ravel(), positions[..., 1].ravel(), c=classes.ravel(),
+                   cmap=SIGN_CMAP, vmin=-1, vmax=1, marker="s", s=side**2, linewidths=0)
         if len(crossings):
-            ax.scatter(crossings[:, 0], crossings[:, 1], s=4, c="#ffdd00", linewidths=0)
-        ax.set_title(f"{title}\n{len(crossings)} crossings")
-        ax.axis("off")
-    fig.suptitle("Jacobian sign: negative red, positive blue, near zero green", fontsize=9)
+            ax.scatter(crossings[:, 0], crossings[:, 1], s=max(1.0, side**2 / 6), c="#ffdd00",
+                       linewidths=0)
+        ax.set_title(f"{title}: {len(crossings)} crossings", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle("Jacobian sign: negative red, positive blue, near zero green; "
+                 "yellow: nullset crossings", fontsize=8, y=0.08, va="bottom")
     _save(fig, path)
 
 

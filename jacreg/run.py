@@ -97,8 +97,8 @@ def write_pictures(folder: Path, result: RegistrationResult) -> None:
         _, last = result.decompositions[-1]
         final_classes = sign_classes(result.det_final, near_zero)
         plot_sign_classes(folder / "jacobian.png", [
-            ("first iteration", first.classes, crossing_points(first)),
-            ("last iteration", final_classes, crossing_points(last)),
+            ("first iteration", first.positions, first.classes, crossing_points(first)),
+            ("last iteration", result.final, final_classes, crossing_points(last)),
         ])
         labels, count = label_regions(last.classes)
         plot_regions(folder / "regions.png", labels, count)
