@@ -389,3 +389,11 @@ def reference_rows(
                                                                                     ).strip(),
                      (info.description or "").replace("|", "\\|")))
     return rows
+
+
+def reference_markdown() -> str:
+    """The README's config table (``python -c "import jacreg.config as c;
+    print(c.reference_markdown())"`` regenerates it)."""
+    lines = ["| key | default | meaning |", "| --- | --- | --- |"]
+    lines += [f"| `{key}` | `{default}` | {text} |" for key, default, text in reference_rows()]
+    return "\n".join(lines)

@@ -51,15 +51,16 @@ def determinant_map(
 
 @dataclass(frozen=True)
 class ReferenceFields:
-    """Reference-side fields of one cycle, stacked for one ``cv2.remap`` each.
+    """Reference-side fields of one cycle, stacked for a single ``cv2.remap``.
 
-    ``jet`` holds ``(G_x, G_y, dG_x/dx, dG_x/dy, dG_y/dx, dG_y/dy)`` where ``G``
-    is the objective's reference gradient (raw or edge-normalised); ``plain``
-    holds ``(R, R_x, R_y, |∇R|)`` for the intensity term and plateau handling.
+    ``stack`` holds ``(G_x, G_y, dG_x/dx, dG_x/dy, dG_y/dx, dG_y/dy)`` where ``G``
+    is the objective's reference gradient (raw or edge-normalised), followed by
+    the channels only some settings need, named in ``extra`` (``R``, ``R_x``,
+    ``R_y`` for the intensity term, ``|grad R|`` for plateau handling).
     """
 
-    jet: np.ndarray  # (H, W, 6) float32
-    plain: np.ndarray  # (H, W, 4) float32
+    stack: np.ndarray  # (H, W, 6 + len(extra)) float32
+    extra: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -91,9 +92,15 @@ def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> Reference
         g_x, g_y = edge_normalize(ref_x, ref_y, config.edge_eps)
     gxy, gxx = np.gradient(g_x)
     gyy, gyx = np.gradient(g_y)
-    jet = np.stack([g_x, g_y, gxx, gxy, gyx, gyy], axis=-1).astype(np.float32)
-    plain = np.stack([reference, ref_x, ref_y, np.hypot(ref_x, ref_y)], axis=-1)
-    return ReferenceFields(jet=jet, plain=plain.astype(np.float32))
+    channels = [g_x, g_y, gxx, gxy, gyx, gyy]
+    extra: list[str] = []
+    if config.intensity_weight > 0:
+        channels += [reference, ref_x, ref_y]
+        extra += ["R", "R_x", "R_y"]
+    if config.plateau_threshold > 0:
+        channels.append(np.hypot(ref_x, ref_y))
+        extra.append("|grad R|")
+    return ReferenceFields(np.stack(channels, axis=-1).astype(np.float32), tuple(extra))
 
 
 def node_features(matching: np.ndarray, config: OptimizeConfig) -> NodeFeatures:
@@ -134,7 +141,9 @@ def evaluate(
     The descent direction is ``-∇_p c / |∇_p c|`` (zero where the gradient is ~0),
     so that the RK4 step length ``h`` is a length in pixels (METHOD section 3).
     """
-    g_x, g_y, gxx, gxy, gyx, gyy = cv2.split(sample(fields.jet, positions))
+    sampled = cv2.split(sample(fields.stack, positions))
+    g_x, g_y, gxx, gxy, gyx, gyy = sampled[:6]
+    extra = dict(zip(fields.extra, sampled[6:], strict=True))
     m_x, m_y = nodes.m_x, nodes.m_y
     det = g_x * m_y - g_y * m_x
     if config.objective in DETERMINANT_OBJECTIVES:
@@ -148,18 +157,16 @@ def evaluate(
         grad_x = -2.0 * dot * (gxx * m_x + gyx * m_y)
         grad_y = -2.0 * dot * (gxy * m_x + gyy * m_y)
     free = None
-    if config.intensity_weight > 0 or config.plateau_threshold > 0:
-        value, ref_x, ref_y, ref_norm = cv2.split(sample(fields.plain, positions))
-        if config.intensity_weight > 0:
-            weight = np.float32(config.intensity_weight)
-            residual = value - nodes.value
-            cost = cost + weight * residual * residual
-            grad_x = grad_x + 2 * weight * residual * ref_x
-            grad_y = grad_y + 2 * weight * residual * ref_y
-        if config.plateau_threshold > 0:
-            free = (ref_norm < config.plateau_threshold) | (
-                nodes.grad_norm < config.plateau_threshold
-            )
+    if config.intensity_weight > 0:
+        weight = np.float32(config.intensity_weight)
+        residual = extra["R"] - nodes.value
+        cost = cost + weight * residual * residual
+        grad_x = grad_x + 2 * weight * residual * extra["R_x"]
+        grad_y = grad_y + 2 * weight * residual * extra["R_y"]
+    if config.plateau_threshold > 0:
+        free = (extra["|grad R|"] < config.plateau_threshold) | (
+            nodes.grad_norm < config.plateau_threshold
+        )
     norm = np.sqrt(grad_x * grad_x + grad_y * grad_y)
     tiny = np.float32(1e-12)
     scale = np.float32(-1.0) / np.maximum(norm, tiny)
