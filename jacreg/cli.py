@@ -22,21 +22,27 @@ def _fail(message: str, code: int) -> None:
     sys.exit(code)
 
 
-def reported(func):
-    """Turn jacreg's exceptions into one line on stderr and an exit status."""
+def reported(interrupted: str):
+    """Turn jacreg's exceptions into one line on stderr and an exit status.
 
-    @functools.wraps(func)
-    def wrapper(*args, **kwargs):
-        try:
-            return func(*args, **kwargs)
-        except UsageError as exc:
-            _fail(str(exc), 2)
-        except JacregError as exc:
-            _fail(str(exc), 1)
-        except KeyboardInterrupt:
-            _fail("interrupted; no output folder was completed", 130)
+    ``interrupted`` is what Ctrl-C leaves behind, said in the command's terms.
+    """
 
-    return wrapper
+    def decorate(func):
+        @functools.wraps(func)
+        def wrapper(*args, **kwargs):
+            try:
+                return func(*args, **kwargs)
+            except UsageError as exc:
+                _fail(str(exc), 2)
+            except JacregError as exc:
+                _fail(str(exc), 1)
+            except KeyboardInterrupt:
+                _fail(f"interrupted; {interrupted}", 130)
+
+        return wrapper
+
+    return decorate
 
 
 config_argument = click.argument(
@@ -66,7 +72,7 @@ def main() -> None:
 @set_option
 @force_option
 @quiet_option
-@reported
+@reported("no output folder was completed")
 def run(config: Path, output: Path | None, overrides: tuple[str, ...], force: bool,
         quiet: bool) -> None:
     """Register the image pair of CONFIG and write the output folder."""
@@ -87,7 +93,7 @@ def run(config: Path, output: Path | None, overrides: tuple[str, ...], force: bo
 @main.command()
 @config_argument
 @set_option
-@reported
+@reported("nothing was written")
 def validate(config: Path, overrides: tuple[str, ...]) -> None:
     """Print the resolved config of CONFIG (defaults filled in), or the error."""
     click.echo(dump_yaml(load_config(config, list(overrides))), nl=False)
@@ -102,7 +108,7 @@ def validate(config: Path, overrides: tuple[str, ...]) -> None:
               help="Send the runs to a Dask distributed scheduler, e.g. tcp://host:8786.")
 @force_option
 @quiet_option
-@reported
+@reported("finished runs are kept; rerun the same command to resume")
 def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | None,
           force: bool, quiet: bool) -> None:
     """Run the parameter grid of CONFIG's sweep: section; write runs, summary, montage."""

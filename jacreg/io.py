@@ -150,6 +150,10 @@ def staged_folder(folder: Path, force: bool = False) -> Iterator[Path]:
     check_output_folder(folder, force)
     folder.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.partial-", dir=folder.parent))
+    # mkdtemp makes a private (0700) folder; give the result the usual permissions
+    umask = os.umask(0)
+    os.umask(umask)
+    staging.chmod(0o777 & ~umask)
     try:
         yield staging
     except BaseException:

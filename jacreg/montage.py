@@ -5,7 +5,7 @@ keys label the rows, those of the column keys the columns (one header line per
 key, so two column keys give a two-level header whose upper labels span their
 groups), and the two input images stand beside the table. A cell shows either
 the run's warped image (``montage.png``) or its deformed mesh over the
-reference (``montage_grid.png``); a grid point that failed or has not run is a
+reference image (``montage_grid.png``); a grid point that failed or has not run is a
 grey cell saying so.
 
 Only drawing lives here; the sweep decides what goes in which cell.
@@ -23,6 +23,8 @@ import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.patches import Polygon, Rectangle  # noqa: E402
+from matplotlib.transforms import Affine2D  # noqa: E402
 
 from .plots import draw_mesh, grid_lines_every  # noqa: E402
 
@@ -93,82 +95,61 @@ class Cell:
 
 
 class _Layout:
-    """Positions in inches from the top-left corner, turned into figure fractions."""
+    """Where everything goes, in inches from the top-left corner of the figure."""
 
     def __init__(self, rows: Axis, columns: Axis, side: int, title: bool):
         self.rows, self.columns = rows, columns
         self.pitch_x = CELL + GAP
         self.pitch_y = CELL + CAPTION + GAP
-        self.side_width = (self.pitch_x + GAP) if side else 0.0
+        self.side_x = MARGIN
+        self.labels_x = MARGIN + ((self.pitch_x + GAP) if side else 0.0)
         self.labels_width = LABEL * rows.levels
         self.top = MARGIN + (TITLE if title else 0.0)
-        self.header = BAND * (columns.levels + (1 if rows.levels else 0))
-        self.x0 = MARGIN + self.side_width + self.labels_width  # left edge of the cells
-        self.y0 = self.top + self.header  # top edge of the cells
-        table_height = self.header + len(rows) * self.pitch_y
-        side_height = side * self.pitch_y + BAND
+        self.x0 = self.labels_x + self.labels_width  # left edge of the cells
+        self.y0 = self.top + BAND * (columns.levels + (1 if rows.levels else 0))  # top edge
+        table_bottom = self.y0 + len(rows) * self.pitch_y
+        side_bottom = self.y0 + side * self.pitch_y
         self.width = self.x0 + len(columns) * self.pitch_x + MARGIN
-        self.height = self.top + max(table_height, side_height) + MARGIN
-
-    def rect(self, x: float, y: float, w: float, h: float) -> list[float]:
-        """Figure-fraction rectangle of a box given in inches from the top-left."""
-        return [x / self.width, 1.0 - (y + h) / self.height, w / self.width, h / self.height]
+        self.height = max(table_bottom, side_bottom) + MARGIN
 
     def cell(self, row: int, column: int) -> tuple[float, float]:
-        """Top-left corner (in) of the picture of cell ``(row, column)``."""
+        """Top-left corner of the picture of cell ``(row, column)``."""
         return self.x0 + column * self.pitch_x, self.y0 + row * self.pitch_y
 
 
-def _text_box(fig, layout: _Layout, box: tuple[float, float, float, float], text: str,
-              *, align: str = "center", shade: bool = False, clip: bool = True,
-              **style) -> None:
-    ax = fig.add_axes(layout.rect(*box))
-    ax.set_axis_off()
+def _box(ax, x: float, y: float, w: float, h: float, text: str, *, shade: bool = False,
+         align: str = "center", **style) -> None:
+    """A text label centred (or aligned) in a box, on a light background if ``shade``."""
     if shade:
-        ax.add_patch(plt.Rectangle((0.01, 0.06), 0.98, 0.88, color="0.93", lw=0,
-                                   transform=ax.transAxes))
-    x = {"center": 0.5, "right": 0.97, "left": 0.03}[align]
-    ax.text(x, 0.5, text, ha=align, va="center", fontsize=FONT, transform=ax.transAxes,
-            clip_on=clip, **style)
+        ax.add_patch(Rectangle((x, y), w, h, facecolor="0.93", edgecolor="none"))
+    tx = {"center": x + w / 2, "right": x + w - 0.04, "left": x + 0.04}[align]
+    style = {"fontsize": FONT, **style}
+    ax.text(tx, y + h / 2, text, ha=align, va="center", **style)
 
 
-def _column_header(fig, layout: _Layout) -> None:
+def _column_header(ax, layout: _Layout) -> None:
     columns, rows = layout.columns, layout.rows
-    left = MARGIN + layout.side_width
     for level in range(columns.levels):
         y = layout.top + level * BAND
-        _text_box(fig, layout, (left, y, layout.labels_width, BAND), columns.names[level],
-                  align="right", clip=False, style="italic")
+        _box(ax, layout.labels_x, y, layout.labels_width, BAND, columns.names[level],
+             align="right", style="italic")
         for first, count, label in columns.spans(level):
             x = layout.x0 + first * layout.pitch_x
-            _text_box(fig, layout, (x, y, count * layout.pitch_x - GAP, BAND), label,
-                      shade=True)
-    if rows.levels:
-        y = layout.top + columns.levels * BAND
-        for level, name in enumerate(rows.names):
-            _text_box(fig, layout, (left + level * LABEL, y, LABEL, BAND), name,
-                      style="italic")
+            _box(ax, x, y + GAP / 2, count * layout.pitch_x - GAP, BAND - GAP, label,
+                 shade=True)
+    y = layout.top + columns.levels * BAND
+    for level, name in enumerate(rows.names):
+        _box(ax, layout.labels_x + level * LABEL, y, LABEL, BAND, name, style="italic")
 
 
-def _row_header(fig, layout: _Layout) -> None:
+def _row_header(ax, layout: _Layout) -> None:
     rows = layout.rows
-    left = MARGIN + layout.side_width
     for level in range(rows.levels):
         for first, count, label in rows.spans(level):
+            x = layout.labels_x + level * LABEL
             y = layout.y0 + first * layout.pitch_y
-            box = (left + level * LABEL, y, LABEL - GAP, count * layout.pitch_y - GAP)
-            _text_box(fig, layout, box, label.replace("-", "-\n", 1) if len(label) > 12
-                      else label, shade=True)
-
-
-def _image_axes(fig, layout: _Layout, x: float, y: float):
-    ax = fig.add_axes(layout.rect(x, y, CELL, CELL))
-    ax.set_xticks([])
-    ax.set_yticks([])
-    for spine in ax.spines.values():
-        spine.set_linewidth(0.4)
-        spine.set_color("0.6")
-    return ax
+            text = label.replace("-", "-\n", 1) if len(label) > 12 else label
+            _box(ax, x, y, LABEL - GAP, count * layout.pitch_y - GAP, text, shade=True)
 
 
 def _read_gray(path: Path) -> np.ndarray | None:
@@ -176,56 +157,78 @@ def _read_gray(path: Path) -> np.ndarray | None:
     return None if data is None else data.astype(np.float64) / 255.0
 
 
-def _draw_missing(ax, word: str) -> None:
-    ax.set_facecolor(GREY)
-    ax.text(0.5, 0.5, word, ha="center", va="center", fontsize=FONT, color="0.25",
-            transform=ax.transAxes)
+def _image(ax, image: np.ndarray, x: float, y: float) -> Polygon:
+    """Draw ``image`` into the cell at ``(x, y)`` with a thin frame; return the frame.
+
+    The frame is a polygon, not a rectangle, so that it can clip lines drawn with
+    ``ax.plot(clip_path=frame)`` (a rectangle becomes a clip box the axes then replaces).
+    """
+    ax.imshow(image, cmap="gray", vmin=0, vmax=1, interpolation="nearest", aspect="auto",
+              extent=(x, x + CELL, y + CELL, y))
+    corners = [(x, y), (x + CELL, y), (x + CELL, y + CELL), (x, y + CELL)]
+    frame = Polygon(corners, closed=True, fill=False, edgecolor="0.6", lw=0.4)
+    ax.add_patch(frame)
+    return frame
 
 
-def _draw_warped(ax, folder: Path) -> bool:
+def _missing(ax, x: float, y: float, word: str) -> None:
+    ax.add_patch(Rectangle((x, y), CELL, CELL, facecolor=GREY, edgecolor="0.6", lw=0.4))
+    ax.text(x + CELL / 2, y + CELL / 2, word, ha="center", va="center", fontsize=FONT,
+            color="0.25")
+
+
+def _pixels_to_cell(ax, shape: tuple[int, int], x: float, y: float):
+    """Transform from pixel coordinates of an image of ``shape`` to its cell at ``(x, y)``."""
+    scale = Affine2D().translate(0.5, 0.5).scale(CELL / shape[1], CELL / shape[0])
+    return scale.translate(x, y) + ax.transData
+
+
+def _draw_warped(ax, folder: Path, x: float, y: float, background: np.ndarray | None) -> bool:
     image = _read_gray(folder / "warped.png")
     if image is None:
         return False
-    ax.imshow(image, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+    _image(ax, image, x, y)
     return True
 
 
-def _draw_mesh_cell(ax, folder: Path) -> bool:
-    background = _read_gray(folder / "reference.png")
+def _draw_mesh(ax, folder: Path, x: float, y: float, background: np.ndarray | None) -> bool:
+    if background is None:
+        background = _read_gray(folder / "reference.png")
     nodes = folder / "nodes.npz"
     if background is None or not nodes.is_file():
         return False
     with np.load(nodes) as data:
         positions = data["final"]
-    ax.imshow(background, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-    draw_mesh(ax, positions, grid_lines_every(background.shape, 16), lw=0.35)
-    ax.set_xlim(-0.5, background.shape[1] - 0.5)
-    ax.set_ylim(background.shape[0] - 0.5, -0.5)
+    frame = _image(ax, background, x, y)
+    draw_mesh(ax, positions, grid_lines_every(background.shape, 16), lw=0.35, clip_path=frame,
+              transform=_pixels_to_cell(ax, background.shape, x, y))
     return True
 
 
-def _cells(fig, layout: _Layout, cells: dict[tuple[int, int], Cell], kind: str) -> None:
-    draw = _draw_mesh_cell if kind == "grid" else _draw_warped
+def _cells(ax, layout: _Layout, cells: dict[tuple[int, int], Cell], kind: str,
+           background: np.ndarray | None) -> None:
+    draw = _draw_mesh if kind == "grid" else _draw_warped
     for row in range(len(layout.rows)):
         for column in range(len(layout.columns)):
             x, y = layout.cell(row, column)
-            ax = _image_axes(fig, layout, x, y)
             cell = cells.get((row, column), Cell("missing"))
             if cell.status != "finished" or cell.folder is None:
-                _draw_missing(ax, cell.status)
-            elif not draw(ax, cell.folder):
-                _draw_missing(ax, "no picture")
+                _missing(ax, x, y, cell.status)
+            elif not draw(ax, cell.folder, x, y, background):
+                _missing(ax, x, y, "no picture")
             if cell.caption:
-                _text_box(fig, layout, (x - GAP / 2, y + CELL, CELL + GAP, CAPTION),
-                          cell.caption, fontsize=FONT - 1.5, color="0.2")
+                ax.text(x + CELL / 2, y + CELL + CAPTION / 2, cell.caption, ha="center",
+                        va="center", fontsize=FONT - 1.5, color="0.2")
 
 
-def _side(fig, layout: _Layout, side: Sequence[tuple[str, np.ndarray]]) -> None:
-    for index, (name, image) in enumerate(side):
-        y = layout.y0 + index * layout.pitch_y
-        _text_box(fig, layout, (MARGIN, y - BAND, CELL, BAND), name, style="italic")
-        ax = _image_axes(fig, layout, MARGIN, y)
-        ax.imshow(image, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+def _side(ax, layout: _Layout, side: Sequence[tuple[str, np.ndarray, str]]) -> None:
+    for index, (name, image, caption) in enumerate(side):
+        x, y = layout.side_x, layout.y0 + index * layout.pitch_y
+        _box(ax, x, y - BAND, CELL, BAND, name, style="italic")
+        _image(ax, image, x, y)
+        if caption:
+            ax.text(x + CELL / 2, y + CELL + CAPTION / 2, caption, ha="center", va="center",
+                    fontsize=FONT - 1.5, color="0.2")
 
 
 def plot_montage(
@@ -234,8 +237,9 @@ def plot_montage(
     columns: Axis,
     cells: dict[tuple[int, int], Cell],
     *,
-    side: Sequence[tuple[str, np.ndarray]] = (),
+    side: Sequence[tuple[str, np.ndarray, str]] = (),
     kind: str = "warped",
+    background: np.ndarray | None = None,
     title: str | None = None,
     dpi: int = 100,
 ) -> None:
@@ -249,10 +253,12 @@ def plot_montage(
         Keys and value labels of the table's rows and columns.
     cells : dict
         ``(row, column) -> Cell``; a missing entry is drawn as a grey ``missing`` cell.
-    side : sequence of (str, ndarray)
-        Named images shown beside the table (the reference and matching inputs).
+    side : sequence of (str, ndarray, str)
+        Name, image and caption of pictures shown beside the table (the two inputs).
     kind : {"warped", "grid"}
-        Draw each run's ``warped.png``, or its final mesh over its ``reference.png``.
+        Draw each run's ``warped.png``, or its final mesh (``nodes.npz``) over ``background``.
+    background : ndarray, optional
+        The image under every mesh (default: each run's preprocessed ``reference.png``).
     title : str, optional
         A line above everything.
     dpi : int
@@ -262,12 +268,16 @@ def plot_montage(
         raise ValueError(f"kind must be 'warped' or 'grid', got {kind!r}")
     layout = _Layout(rows, columns, len(side), title is not None)
     fig = plt.figure(figsize=(layout.width, layout.height))
+    ax = fig.add_axes((0, 0, 1, 1))  # one axes in inches from the top-left corner
+    ax.set_axis_off()
     if title is not None:
-        _text_box(fig, layout, (MARGIN, MARGIN, layout.width - 2 * MARGIN, TITLE), title,
-                  align="left", fontweight="bold")
-    _column_header(fig, layout)
-    _row_header(fig, layout)
-    _cells(fig, layout, cells, kind)
-    _side(fig, layout, side)
+        _box(ax, MARGIN, MARGIN, layout.width - 2 * MARGIN, TITLE, title, align="left",
+             fontweight="bold")
+    _column_header(ax, layout)
+    _row_header(ax, layout)
+    _cells(ax, layout, cells, kind, background)
+    _side(ax, layout, side)
+    ax.set_xlim(0, layout.width)
+    ax.set_ylim(layout.height, 0)
     fig.savefig(path, dpi=dpi)
     plt.close(fig)

@@ -34,7 +34,7 @@ Output folder
                             NCC/MSE before and after, fold fraction, iterations, wall time,
                             EPE columns when a ground truth is given, and the error if any
 ``OUT/montage.png``         the warped images as a labelled table, reference and matching beside
-``OUT/montage_grid.png``    the same table of each run's final mesh over its reference
+``OUT/montage_grid.png``    the same table of each run's final mesh over the reference image
 ``OUT/sweep.yaml``          the sweep config as read; marks the folder as this sweep's
 ``OUT/errors/<run id>.txt`` the error (and traceback for an unexpected one) of a failed point
 ==========================  ==================================================================
@@ -60,9 +60,11 @@ and the montages are rewritten; nothing else in the folder is removed.
 
 Execution
 ---------
-``jobs=1`` runs in this process; ``jobs=N`` in N worker processes; ``scheduler=ADDRESS`` sends
-the runs to a running Dask distributed cluster, whose workers need jacreg installed and the
-output folder and images at the same paths (a shared file system). On Ctrl-C the pending runs
+``jobs=1`` runs in this process; ``jobs=N`` in N worker processes (started by ``forkserver``
+where available, else ``spawn``, so a script calling :func:`run_sweep` needs the usual
+``if __name__ == "__main__":`` guard); ``scheduler=ADDRESS`` sends the runs to a running Dask
+distributed cluster, whose workers need jacreg installed and the output folder and images at
+the same paths (a shared file system). On Ctrl-C the pending runs
 are cancelled, local workers are stopped, their half-written folders removed and the summary of
 what finished is written before ``KeyboardInterrupt`` is re-raised; a run already started on a
 Dask worker cannot be stopped from here and may still complete.
@@ -83,7 +85,6 @@ import re
 import shutil
 import signal
 import sys
-import tempfile
 import traceback
 import uuid
 from collections import Counter
@@ -99,6 +100,9 @@ import yaml
 from .config import RunConfig, all_keys, load_yaml, resolve, to_dict
 from .errors import ConfigError, JacregError, MissingExtraError, OutputExistsError, UsageError
 from .io import read_image
+from .metrics import ncc
+from .montage import Axis, Cell, plot_montage
+from .run import run_experiment
 
 #: Metrics of ``metrics.json`` copied into every row of ``summary.csv``.
 SUMMARY_METRICS = (
@@ -193,7 +197,8 @@ class SweepResult:
     rows : list of dict
         The rows of ``summary.csv``.
     ran, reused, failed : list of str
-        Run ids run now, reused from an earlier sweep, and failed (now or at resolution).
+        Run ids of the points that ran and finished now, that were reused from an earlier
+        sweep, and that failed (when run, or already when their config was resolved).
     """
 
     folder: Path
@@ -408,8 +413,6 @@ def run_point(config: dict[str, Any], folder: str) -> dict[str, Any]:
         ``{"status": "finished", "metrics": {...}}`` or ``{"status": "failed", "error": str}``
         (with ``"traceback"`` for an error jacreg did not raise on purpose).
     """
-    from .run import run_experiment
-
     try:
         _, result = run_experiment(RunConfig.model_validate(config), folder, force=True,
                                    progress=False)
@@ -560,13 +563,13 @@ def _runner(tasks: Sequence[_Task], jobs: int | None, client) -> Iterator:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    handle, temporary = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    """Write ``text`` to a hidden sibling, then rename it over ``path``."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with os.fdopen(handle, "w", encoding="utf-8", newline="") as stream:
-            stream.write(text)
+        temporary.write_text(text, encoding="utf-8", newline="")
         os.replace(temporary, path)
     except BaseException:
-        Path(temporary).unlink(missing_ok=True)
+        temporary.unlink(missing_ok=True)
         raise
 
 
@@ -654,9 +657,7 @@ def write_summary(folder: Path, sweep: Sweep, rows: Sequence[dict[str, Any]]) ->
 # montages
 
 
-def _axis(sweep: Sweep, keys: Sequence[str]):
-    from .montage import Axis
-
+def _axis(sweep: Sweep, keys: Sequence[str]) -> Axis:
     names = dict(zip(sweep.keys, short_names(sweep.keys), strict=True))
     lists = [sweep.values[sweep.keys.index(k)] for k in keys]
     entries = tuple(tuple(label(v) for v in combo) for combo in itertools.product(*lists))
@@ -680,31 +681,34 @@ def _caption(row: dict[str, Any]) -> str:
     return text
 
 
-def _side_images(configs: Sequence[dict[str, Any]]) -> list[tuple[str, np.ndarray]]:
+def _side_images(configs: Sequence[dict[str, Any]]) -> list[tuple[str, np.ndarray, str]]:
+    """The first resolvable pair of input images, the matching captioned with its NCC."""
     for config in configs:
         try:
-            return [(name, read_image(config[name], name, notify=False))
-                    for name in ("reference", "matching")]
+            reference, matching = (read_image(config[name], name, notify=False)
+                                   for name in ("reference", "matching"))
         except (JacregError, KeyError, TypeError):
             continue
+        if reference.shape == matching.shape:
+            return [("reference", reference, ""),
+                    ("matching", matching, f"NCC {ncc(reference, matching):.3f} unregistered")]
     return []
 
 
 def write_montages(folder: Path, sweep: Sweep, points: Sequence[GridPoint],
                    rows: Sequence[dict[str, Any]], configs: Sequence[dict[str, Any]]) -> None:
     """``montage.png`` (warped images) and ``montage_grid.png`` (meshes) of the sweep."""
-    from .montage import Cell, plot_montage
-
     cells = {}
     for point, row in zip(points, rows, strict=True):
         where = (_position(sweep, point, sweep.rows), _position(sweep, point, sweep.columns))
         cells[where] = Cell(row["status"], folder / point.run_id, _caption(row))
     row_axis, column_axis = _axis(sweep, sweep.rows), _axis(sweep, sweep.columns)
     side = _side_images(configs)
+    background = side[0][1] if side else None
     for name, kind, what in (("montage.png", "warped", "warped matching images"),
                              ("montage_grid.png", "grid", "final meshes over the reference")):
         plot_montage(folder / name, row_axis, column_axis, cells, side=side, kind=kind,
-                     title=f"{sweep.path.name}: {what}")
+                     background=background, title=f"{sweep.path.name}: {what}")
 
 
 # ---------------------------------------------------------------------------

@@ -1,0 +1,21 @@
+# Table A.8: the phantom rotated 10 degrees; both images filtered alike.
+# Sweep: the thesis's 3 x 2 x 4 grid (mode x multi-scale x Perona-Malik iterations), 24 runs.
+# Run with: jacreg sweep configs/thesis/table-A8.yaml -o out/table-A8
+preset: thesis
+reference: ../../samples/32/phantom_rot10/reference.png
+matching: ../../samples/32/phantom_rot10/matching.png
+ground_truth: ../../samples/32/phantom_rot10/field.npy
+preprocess:
+  perona_malik:
+    conductance: 0.2
+    apply_to: both
+  blur:
+    count: 32
+    apply_to: both
+sweep:
+  mode: [global, local-rigid, local-non-rigid]
+  multiscale.enabled: [false, true]
+  preprocess.perona_malik.iterations: [0, 10, 100, 1000]
+table:
+  rows: [mode]
+  columns: [multiscale.enabled, preprocess.perona_malik.iterations]
