@@ -80,6 +80,9 @@ class RegularizationConfig(_Section):
 
 class OptimizeConfig(_Section):
     step: float = Field(0.5, gt=0, le=10, description="RK4 step length h in pixels.")
+    adaptive_step: bool = Field(
+        False, description="Per-node h: halve when a node's step reverses, regrow up to step."
+    )
     damping: float = Field(
         THESIS_DAMPING, ge=0, description="d_ref of w_d = min(|d|/d_ref, 1); 0 disables damping."
     )
@@ -147,6 +150,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "damping": THESIS_DAMPING,
             "plateau_threshold": 0.0,
             "intensity_weight": 0.0,
+            "adaptive_step": False,
             "fold_guard": False,
             "regularization": {
                 "kind": "neighbour-average",

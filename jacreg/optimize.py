@@ -51,14 +51,17 @@ def gradient_step(
     positions: np.ndarray,
     current: Evaluation,
     config: OptimizeConfig,
+    lengths: np.ndarray | None = None,
 ) -> np.ndarray:
     """Each node's own step ``g = w_d * h * RK4(p)`` of the unit descent field.
 
     One classical Runge–Kutta-4 step of the normalised direction field, so that
     ``h`` is a length in pixels; ``current`` is the evaluation at ``positions``
     (the RK4 stage ``k1``), passed in because the caller has it already.
+    ``lengths`` (H, W) gives each node its own ``h`` (adaptive steps); default
+    ``config.step`` for all.
     """
-    h = np.float32(config.step)
+    h = np.float32(config.step) if lengths is None else lengths[..., None]
     k1 = current.direction
     k2 = evaluate(fields, nodes, positions + (h / 2) * k1, config).direction
     k3 = evaluate(fields, nodes, positions + (h / 2) * k2, config).direction
@@ -67,7 +70,23 @@ def gradient_step(
     weight = damping_weight(current.cost, config.damping)
     if current.free is not None:
         weight = np.where(current.free, np.float32(0.0), weight)
-    return (weight * h)[..., None] * rk4
+    return weight[..., None] * h * rk4
+
+
+#: Adaptive steps: shrink a node's h by this when its step reverses, grow it while it does not.
+STEP_SHRINK, STEP_GROW = np.float32(0.5), np.float32(1.2)
+
+
+def adapt_lengths(lengths: np.ndarray, step: np.ndarray, previous: np.ndarray,
+                  h_max: float) -> np.ndarray:
+    """Per-node step lengths, Rprop-style: halve where the step reversed, else grow to ``h_max``.
+
+    A node that oscillates around its optimum (the thesis's "restless" mesh)
+    takes ever shorter steps; one still travelling keeps the full length.
+    """
+    turn = (step * previous).sum(axis=-1)
+    grown = np.minimum(lengths * STEP_GROW, np.float32(h_max))
+    return np.where(turn < 0, lengths * STEP_SHRINK, np.where(turn > 0, grown, lengths))
 
 
 class _Padded:
@@ -305,15 +324,18 @@ def node_velocity(
     config: OptimizeConfig,
     decomposition: Decomposition | None,
     grid: np.ndarray | None = None,
+    step: np.ndarray | None = None,
 ) -> np.ndarray:
     """The velocity ``v = g + lambda r`` of every node for one iteration.
 
     Then, as configured: Gaussian smoothing of the velocity (fluid) and of the
-    resulting displacement (elastic), and the fold guard. ``decomposition`` is
+    resulting displacement (elastic); nodes are kept on the image; the fold guard. ``decomposition`` is
     None in global mode; otherwise neighbours across the nullset are decoupled.
+    ``step`` is the nodes' own steps ``g`` if the caller computed them already.
     """
     reg = config.regularization
-    step = gradient_step(fields, nodes, positions, current, config)
+    if step is None:
+        step = gradient_step(fields, nodes, positions, current, config)
     velocity = step
     if reg.weight > 0 and reg.kind != "gaussian":
         term = neighbour_term(step, positions, current, nodes, config, decomposition)
@@ -323,9 +345,23 @@ def node_velocity(
         grid = identity_positions(positions.shape[:2]) if grid is None else grid
         target = grid + smooth_field(positions + velocity - grid, reg.elastic_sigma)
         velocity = target - positions
+    velocity = keep_inside(positions, velocity)
     if config.fold_guard:
         velocity = fold_guard(positions, velocity)
     return velocity
+
+
+def keep_inside(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    """Shorten steps so that every node stays on the reference image ``[0, W-1] x [0, H-1]``.
+
+    Outside the image the sampled fields are the replicated border, whose
+    direction field can carry a node away for ever.
+    """
+    h, w = positions.shape[:2]
+    target = positions + velocity
+    np.clip(target[..., 0], 0, w - 1, out=target[..., 0])
+    np.clip(target[..., 1], 0, h - 1, out=target[..., 1])
+    return target - positions
 
 
 # ---------------------------------------------------------------------------
@@ -457,15 +493,24 @@ def run_cycle(
     started = time.perf_counter()
     iteration = 0
     reason = "max-iterations"
+    lengths = None
+    if config.adaptive_step:
+        lengths = np.full(positions.shape[:2], config.step, np.float32)
+    previous = None
     while True:
         iteration += 1
         if mode == "local-non-rigid" and iteration > 1:
             decomposition = decompose(current.det, positions, config.near_zero)
+        step = gradient_step(fields, nodes, positions, current, config, lengths)
+        if lengths is not None:
+            if previous is not None:
+                lengths = adapt_lengths(lengths, step, previous, config.step)
+            previous = step
         velocity = node_velocity(fields, nodes, positions, current, config,
-                                 decomposition if local else None, grid)
+                                 decomposition if local else None, grid, step)
         positions = positions + velocity
         current = evaluate(fields, nodes, positions, config)
-        mean_step = float(np.mean(np.linalg.norm(velocity, axis=-1)))
+        mean_step = float(np.mean(np.sqrt((velocity * velocity).sum(axis=-1))))
         classes = (sign_classes(current.det, config.near_zero)
                    if mode != "local-rigid" else decomposition.classes)
         record = _record(iteration, current, mean_step, classes, count_regions)
