@@ -1,0 +1,777 @@
+"""Quality and speed of jacreg beside established methods -> ``benchmarks/results.md``.
+
+Run from the repository root (``make bench`` does)::
+
+    .venv/bin/python benchmarks/bench.py            # full run, ~10-15 min on 2 cores
+    .venv/bin/python benchmarks/bench.py --quick    # smoke run, about a minute
+
+Quality: every ground-truth pair of ``samples/manifest.json`` (all sizes unless ``--sizes``
+says otherwise) is registered by every entry of :data:`VARIANTS`
+(``jacreg.register`` overrides, dotted keys allowed), in a pool of worker processes; the
+per-run figures go to ``quality.csv`` and a summary per variant to ``results.md``.
+Speed: per-iteration time and node-updates per second of each mode at a fixed iteration
+count, a full default run beside the SimpleITK demons, and the peak memory per node of a
+default run, checked against :data:`TARGETS`.
+
+To add a row to the quality table, add an entry to :data:`VARIANTS`; nothing else
+needs to change.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import datetime as _dt
+import functools
+import importlib.util
+import json
+import multiprocessing
+import os
+import platform
+import resource
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+import jacreg
+from jacreg.schedule import as_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLES = ROOT / "samples"
+
+#: Rows of the quality table: name -> overrides of ``jacreg.register`` (dotted keys allowed).
+VARIANTS: dict[str, dict[str, Any]] = {
+    "thesis global": {"preset": "thesis", "mode": "global"},
+    "thesis local-rigid": {"preset": "thesis", "mode": "local-rigid"},
+    "thesis local-non-rigid": {"preset": "thesis", "mode": "local-non-rigid"},
+    "default": {},
+    "opencv-dis": {"method": "opencv-dis"},
+    "opencv-farneback": {"method": "opencv-farneback"},
+    "simpleitk-demons": {"method": "simpleitk-demons"},
+}
+
+#: Settings of the speed runs: one cycle at blur 2 and exactly ``stop.max_iterations``.
+SPEED_OVERRIDES: dict[str, Any] = {
+    "multiscale.enabled": False,
+    "preprocess.blur.count": 2,
+    "stop.patience": 1_000_000,
+    "stop.tol": 0.0,
+}
+
+MODES = ("global", "local-rigid", "local-non-rigid")
+SPEED_PAIR = "phantom_rot05"
+QUALITY_COLUMNS = (
+    "variant", "size", "pair", "method", "mode", "epe_mean", "epe_identity", "epe_ratio",
+    "ncc_before", "ncc_after", "fold_fraction", "jacobian_min", "iterations", "capped",
+    "wall_time_s", "optimize_time_s", "error",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """How much a bench run measures.
+
+    ``quality_cap`` is the ``stop.max_iterations`` (per cycle) of the Jacobian quality
+    runs that do not set it themselves (None: the variant's own); ``memory_cap`` the same
+    for the memory probe, whose peak does not grow with the iteration count.
+    """
+
+    quality_sizes: tuple[int, ...]
+    quality_cap: int | None
+    speed_sizes: tuple[int, ...]
+    speed_iterations: int
+    compare_size: int
+    memory_size: int
+    memory_cap: int
+
+
+FULL = Settings(quality_sizes=(32, 64, 128, 256), quality_cap=200,
+                speed_sizes=(64, 128, 256, 512, 1024), speed_iterations=20,
+                compare_size=256, memory_size=1024, memory_cap=3)
+QUICK = Settings(quality_sizes=(32,), quality_cap=30, speed_sizes=(64, 128),
+                 speed_iterations=5, compare_size=64, memory_size=128, memory_cap=2)
+
+
+# ---------------------------------------------------------------------------
+# inputs
+
+
+def manifest(sizes: Iterable[int]) -> list[dict[str, Any]]:
+    """Entries of ``samples/manifest.json`` of the given sizes (each has a field)."""
+    wanted = set(sizes)
+    entries = json.loads((SAMPLES / "manifest.json").read_text(encoding="utf-8"))
+    return [e for e in entries if e["size"] in wanted and e.get("field")]
+
+
+def load_sample(entry: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(reference, matching, field)`` of a manifest entry (8-bit images)."""
+    ref = cv2.imread(str(SAMPLES / entry["reference"]), cv2.IMREAD_GRAYSCALE)
+    mat = cv2.imread(str(SAMPLES / entry["matching"]), cv2.IMREAD_GRAYSCALE)
+    return ref, mat, np.load(SAMPLES / entry["field"])
+
+
+def _make_samples_module():
+    path = SAMPLES / "make_samples.py"
+    spec = importlib.util.spec_from_file_location("jacreg_make_samples", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@functools.cache
+def phantom_pair(size: int, pair: str = SPEED_PAIR) -> tuple[np.ndarray, np.ndarray, str]:
+    """A sample pair at any size: the file if bundled, else rendered by ``make_pair``.
+
+    Falls back to ``cv2.resize`` of the 256 px pair when the generator cannot be
+    imported. Returns the images and where they came from.
+    """
+    folder = SAMPLES / str(size) / pair
+    if (folder / "reference.png").is_file():
+        entry = {"reference": f"{size}/{pair}/reference.png",
+                 "matching": f"{size}/{pair}/matching.png", "field": f"{size}/{pair}/field.npy"}
+        ref, mat, _ = load_sample(entry)
+        return ref, mat, "samples file"
+    try:
+        ref, mat, _ = _make_samples_module().make_pair(pair, size)
+        return ref, mat, "make_pair render"
+    except Exception:  # noqa: BLE001 - any failure of the generator: resize instead
+        ref, mat, _ = load_sample({"reference": f"256/{pair}/reference.png",
+                                   "matching": f"256/{pair}/matching.png",
+                                   "field": f"256/{pair}/field.npy"})
+        resize = lambda im: cv2.resize(im, (size, size), interpolation=cv2.INTER_CUBIC)  # noqa: E731
+        return resize(ref), resize(mat), "cv2.resize of 256 px"
+
+
+def with_cap(overrides: dict[str, Any], cap: int | None) -> dict[str, Any]:
+    """``overrides`` with ``stop.max_iterations = cap`` unless they set it (baselines: as is)."""
+    sets_it = "stop.max_iterations" in overrides or "max_iterations" in overrides.get("stop", {})
+    if cap is None or sets_it or overrides.get("method", "jacobian") != "jacobian":
+        return dict(overrides)
+    return {**overrides, "stop.max_iterations": cap}
+
+
+# ---------------------------------------------------------------------------
+# quality
+
+
+def _single_thread() -> None:
+    """Pool initializer: one thread per worker, so two workers share two cores fairly."""
+    cv2.setNumThreads(1)
+    try:
+        import SimpleITK as sitk
+
+        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(1)
+    except ImportError:
+        pass
+
+
+def quality_run(variant: str, overrides: dict[str, Any], entry: dict[str, Any],
+                cap: int | None) -> dict[str, Any]:
+    """Register one sample with one variant; a row of ``quality.csv``.
+
+    An exception is reported in the row's ``error`` so that one broken variant
+    leaves the other rows intact.
+    """
+    row: dict[str, Any] = {key: None for key in QUALITY_COLUMNS}
+    row.update(variant=variant, size=entry["size"], pair=entry["pair"])
+    ref, mat, truth = load_sample(entry)
+    try:
+        config = as_config(with_cap(overrides, cap))
+        metrics = jacreg.register(ref, mat, config, ground_truth=truth).metrics
+    except Exception as exc:  # noqa: BLE001 - recorded, shown in results.md
+        row["error"] = f"{type(exc).__name__}: {exc}"
+        return row
+    row.update({k: metrics.get(k) for k in QUALITY_COLUMNS if k in metrics})
+    row["capped"] = config.method == "jacobian" and any(
+        c["stop_reason"] == "max-iterations" for c in metrics["cycles"])
+    return row
+
+
+def run_quality(entries: list[dict[str, Any]], cap: int | None, jobs: int) -> list[dict]:
+    """Every (variant, sample) through :func:`quality_run` in a pool of ``jobs`` workers."""
+    tasks = [(name, overrides, entry) for name, overrides in VARIANTS.items() for entry in entries]
+    tasks.sort(key=lambda t: -t[2]["size"])  # the long runs first
+    rows = []
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context,
+                             initializer=_single_thread) as pool:
+        futures = [pool.submit(quality_run, *task, cap) for task in tasks]
+        for done, future in enumerate(as_completed(futures), start=1):
+            row = future.result()
+            rows.append(row)
+            figure = row["error"] or f"EPE ratio {_fmt(row['epe_ratio'])}"
+            log(f"[{done}/{len(tasks)}] {row['variant']} {row['size']}/{row['pair']}: {figure}"
+                f" ({_fmt(row['wall_time_s'], 1)} s)")
+    order = {name: i for i, name in enumerate(VARIANTS)}
+    rows.sort(key=lambda r: (order[r["variant"]], r["size"], r["pair"]))
+    return rows
+
+
+def _values(rows: list[dict], key: str) -> np.ndarray:
+    return np.array([np.nan if r[key] is None else float(r[key]) for r in rows], dtype=float)
+
+
+def summarise(rows: list[dict], sizes: tuple[int, ...]) -> list[dict[str, Any]]:
+    """Per variant: mean EPE (px) and EPE ratio (all, per size), NCC, folds, time."""
+    summary = []
+    for name in VARIANTS:
+        mine = [r for r in rows if r["variant"] == name]
+        ok = [r for r in mine if r["error"] is None]
+        item = {"variant": name, "runs": len(ok), "errors": len(mine) - len(ok)}
+        if ok:
+            item.update(
+                epe_mean=np.nanmean(_values(ok, "epe_mean")),
+                epe_ratio=np.nanmean(_values(ok, "epe_ratio")),
+                ncc_after=np.nanmean(_values(ok, "ncc_after")),
+                fold_max=np.nanmax(_values(ok, "fold_fraction")),
+                wall_mean=np.nanmean(_values(ok, "wall_time_s")),
+                capped=sum(bool(r["capped"]) for r in ok),
+            )
+            for size in sizes:
+                at = [r for r in ok if r["size"] == size]
+                item[f"ratio_{size}"] = np.nanmean(_values(at, "epe_ratio")) if at else np.nan
+        summary.append(item)
+    return summary
+
+
+def verdict(summary: list[dict[str, Any]]) -> list[str]:
+    """Sentences naming the best variant by mean EPE ratio and the margins, all computed.
+
+    Only variants that completed every run compete.
+    """
+    ranked = sorted((s for s in summary if s["runs"] and not s["errors"]),
+                    key=lambda s: s["epe_ratio"])
+    if not ranked:
+        return ["No variant completed every run."]
+    best = ranked[0]
+    lines = [f"Best by mean EPE ratio: **{best['variant']}** ({best['epe_ratio']:.3f})."]
+    if len(ranked) > 1:
+        lines.append(f"It leads the runner-up, {_compared(best, ranked[1])}.")
+    is_baseline = [VARIANTS[s["variant"]].get("method", "jacobian") != "jacobian" for s in ranked]
+    baselines = [s for s, b in zip(ranked, is_baseline, strict=True) if b]
+    methods = [s for s, b in zip(ranked, is_baseline, strict=True) if not b]
+    if baselines and methods:
+        ours, theirs = methods[0], baselines[0]
+        side = "ahead of" if ours["epe_ratio"] < theirs["epe_ratio"] else "behind"
+        lines.append(f"The best Jacobian variant, {ours['variant']} ({ours['epe_ratio']:.3f}), "
+                     f"is {side} the best baseline, {_compared(ours, theirs)}.")
+    return lines
+
+
+def _compared(first: dict, second: dict) -> str:
+    """``second`` named with its ratio, and the gap to ``first`` (absolute and relative)."""
+    better, worse = sorted((first, second), key=lambda s: s["epe_ratio"])
+    gap = worse["epe_ratio"] - better["epe_ratio"]
+    relative = (f"{worse['variant']}'s is {100 * gap / better['epe_ratio']:.0f} % higher"
+                if better["epe_ratio"] > 0 else "relative gap n/a")
+    named = f"{second['variant']} ({second['epe_ratio']:.3f})"
+    return f"{named}, by {gap:.3f} in EPE ratio ({relative})"
+
+
+# ---------------------------------------------------------------------------
+# speed
+
+
+def speed_run(ref: np.ndarray, mat: np.ndarray, mode: str, iterations: int) -> dict[str, Any]:
+    """One fixed-iteration run; per-iteration time and node-updates per second."""
+    overrides = {**SPEED_OVERRIDES, "mode": mode, "stop.max_iterations": iterations}
+    metrics = jacreg.register(ref, mat, overrides).metrics
+    nodes = ref.size
+    opt = metrics["optimize_time_s"]
+    done = metrics["iterations"]
+    return {"mode": mode, "size": ref.shape[0], "nodes": nodes, "iterations": done,
+            "optimize_time_s": opt, "per_iteration_s": opt / done,
+            "node_updates_per_s": nodes * done / opt}
+
+
+def run_speed(settings: Settings) -> tuple[list[dict[str, Any]], dict[int, str]]:
+    """Every mode at every speed size; small sizes repeated and the fastest kept."""
+    rows, sources = [], {}
+    small = phantom_pair(min(settings.speed_sizes))
+    speed_run(small[0], small[1], "global", 2)  # warm-up: first-call costs out of the table
+    for size in settings.speed_sizes:
+        ref, mat, sources[size] = phantom_pair(size)
+        for mode in MODES:
+            repeats = 3 if size <= 128 else 1
+            runs = [speed_run(ref, mat, mode, settings.speed_iterations) for _ in range(repeats)]
+            best = min(runs, key=lambda r: r["per_iteration_s"])
+            rows.append(best)
+            log(f"speed {mode} {size} px: {1e3 * best['per_iteration_s']:.1f} ms/iteration, "
+                f"{best['node_updates_per_s'] / 1e6:.2f} M node-updates/s")
+    return rows, sources
+
+
+def compare_with_demons(size: int) -> list[dict[str, Any]]:
+    """A full default run and the SimpleITK demons on the same pair (wall time each)."""
+    entry = {"reference": f"{size}/{SPEED_PAIR}/reference.png",
+             "matching": f"{size}/{SPEED_PAIR}/matching.png",
+             "field": f"{size}/{SPEED_PAIR}/field.npy"}
+    ref, mat, truth = load_sample(entry)
+    rows = []
+    for name, overrides in (("default", {}), ("simpleitk-demons", {"method": "simpleitk-demons"})):
+        started = time.perf_counter()
+        try:
+            metrics = jacreg.register(ref, mat, overrides, ground_truth=truth).metrics
+        except Exception as exc:  # noqa: BLE001 - e.g. SimpleITK missing
+            rows.append({"variant": name, "error": f"{type(exc).__name__}: {exc}"})
+            continue
+        wall = time.perf_counter() - started
+        rows.append({"variant": name, "wall_time_s": wall, "iterations": metrics["iterations"],
+                     "epe_ratio": metrics.get("epe_ratio"), "error": None})
+        log(f"compare {name} {size} px: {wall:.2f} s")
+    return rows
+
+
+def memory_probe(folder: Path, overrides: dict[str, Any]) -> dict[str, Any]:
+    """Peak resident memory of one ``register`` call in a fresh process, above its baseline.
+
+    The child imports jacreg and loads the pair from ``.npy`` files (so no image
+    generation inflates its high-water mark), then measures around the call; see
+    :func:`_probe_child`.
+    """
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--memory-probe", str(folder),
+           json.dumps(overrides)]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=True, cwd=ROOT)
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _proc_status(key: str) -> int | None:
+    """A ``/proc/self/status`` size in bytes (``VmRSS``, ``VmHWM``), None off Linux."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak() -> bool:
+    """Reset the kernel's resident high-water mark to the current RSS (Linux >= 4.0)."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return True
+
+
+def _maxrss_bytes() -> int:
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(rss if sys.platform == "darwin" else rss * 1024)
+
+
+def _probe_child(folder: Path, overrides: str) -> None:
+    """Body of ``--memory-probe``: print one JSON line of baseline and peak RSS.
+
+    On Linux the high-water mark ``VmHWM`` is reset to the current ``VmRSS`` just
+    before the call (``/proc/self/clear_refs``), so the peak is the call's own.
+    ``ru_maxrss`` is not used there: Linux carries the parent's high-water mark
+    over ``fork`` + ``exec``. Elsewhere ``ru_maxrss`` before and after is the fallback.
+    """
+    from jacreg import baselines, render, run  # noqa: F401 - everything register may import
+
+    ref = np.load(folder / "reference.npy")
+    mat = np.load(folder / "matching.npy")
+    if _proc_status("VmHWM") is not None and _reset_peak():
+        how = "VmHWM after the call minus VmRSS before it (/proc/self, peak reset by clear_refs)"
+        baseline, peak_of = _proc_status("VmRSS"), lambda: _proc_status("VmHWM")
+    else:
+        how = "ru_maxrss after the call minus before it"
+        baseline, peak_of = _maxrss_bytes(), _maxrss_bytes
+    started = time.perf_counter()
+    metrics = jacreg.register(ref, mat, json.loads(overrides)).metrics
+    peak = peak_of()
+    print(json.dumps({"nodes": int(ref.size), "baseline_rss": baseline, "peak_rss": peak,
+                      "bytes_per_node": (peak - baseline) / ref.size, "how": how,
+                      "iterations": metrics["iterations"],
+                      "wall_time_s": time.perf_counter() - started}))
+
+
+def run_memory(settings: Settings) -> dict[str, Any]:
+    """Peak memory per node of a default run at ``settings.memory_size``."""
+    ref, mat, source = phantom_pair(settings.memory_size)
+    overrides = {"stop.max_iterations": settings.memory_cap}
+    with tempfile.TemporaryDirectory(prefix="jacreg-bench-") as tmp:
+        np.save(Path(tmp) / "reference.npy", ref)
+        np.save(Path(tmp) / "matching.npy", mat)
+        probe = memory_probe(Path(tmp), overrides)
+    probe.update(size=settings.memory_size, source=source, overrides=overrides)
+    log(f"memory {settings.memory_size} px: {probe['bytes_per_node']:.0f} bytes/node")
+    return probe
+
+
+# ---------------------------------------------------------------------------
+# targets
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    """A figure of the speed section with its threshold; ``measure`` returns None if absent."""
+
+    name: str
+    threshold: str
+    measure: Callable[[dict[str, Any]], tuple[float, str] | None]
+    met: Callable[[float], bool]
+
+
+def _rate(mode: str, size: int):
+    def measure(data):
+        row = _speed_row(data, mode, size)
+        if row is None:
+            return None
+        value = row["node_updates_per_s"]
+        return value, f"{value / 1e6:.2f} M/s"
+    return measure
+
+
+def _linearity(mode: str, small: int, large: int):
+    def measure(data):
+        lo, hi = _speed_row(data, mode, small), _speed_row(data, mode, large)
+        if lo is None or hi is None:
+            return None
+        ratio = hi["per_iteration_s"] / lo["per_iteration_s"]
+        return ratio, f"{ratio:.1f}x for {(large / small) ** 2:.0f}x the pixels"
+    return measure
+
+
+def _compare(data):
+    times = {r["variant"]: r.get("wall_time_s") for r in data["compare"] if not r.get("error")}
+    if data["compare_size"] != 256 or len(times) < 2:
+        return None
+    ratio = times["default"] / times["simpleitk-demons"]
+    return ratio, (f"{times['default']:.1f} s vs {times['simpleitk-demons']:.1f} s "
+                   f"({ratio:.1f}x)")
+
+
+def _memory(data):
+    probe = data["memory"]
+    if probe is None or probe["size"] != 1024:
+        return None
+    return probe["bytes_per_node"], f"{probe['bytes_per_node']:.0f} B/node"
+
+
+def _speed_row(data, mode, size):
+    return next((r for r in data["speed"] if r["mode"] == mode and r["size"] == size), None)
+
+
+#: The targets of issue 5 (on 2 cores), each evaluated from the measured figures.
+TARGETS = [
+    Target("global node-updates/s at 512 px", ">= 10 M/s", _rate("global", 512),
+           lambda v: v >= 10e6),
+    Target("local-non-rigid node-updates/s at 512 px", ">= 5 M/s",
+           _rate("local-non-rigid", 512), lambda v: v >= 5e6),
+    *[Target(f"{m} per-iteration time 1024 px / 256 px", "<= 20x", _linearity(m, 256, 1024),
+             lambda v: v <= 20.0) for m in MODES],
+    Target("default full run vs SimpleITK demons at 256 px (wall time)", "<= 1x", _compare,
+           lambda v: v <= 1.0),
+    Target("peak memory of a default run at 1024 px", "<= 300 B/node", _memory,
+           lambda v: v <= 300.0),
+]
+
+
+def evaluate_targets(data: dict[str, Any]) -> list[tuple[str, str, str, str]]:
+    """``(target, threshold, measured, MET / NOT MET / n/a)`` for every target."""
+    out = []
+    for target in TARGETS:
+        found = target.measure(data)
+        if found is None:
+            out.append((target.name, target.threshold, "not measured", "n/a"))
+            continue
+        value, shown = found
+        out.append((target.name, target.threshold, shown,
+                    "MET" if target.met(value) else "NOT MET"))
+    return out
+
+
+# ---------------------------------------------------------------------------
+# report
+
+
+def log(message: str) -> None:
+    """Progress on stderr."""
+    print(f"bench: {message}", file=sys.stderr, flush=True)
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "–"
+    if isinstance(value, float | np.floating):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    """A Markdown table."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return lines
+
+
+def command_line() -> str:
+    """The command that made this report, as typed from the repository root."""
+    exe = Path(sys.executable)
+    try:
+        exe = exe.relative_to(Path.cwd())
+    except ValueError:
+        pass
+    script = os.path.relpath(Path(sys.argv[0]).resolve(), Path.cwd())
+    cmd = shlex.join([str(exe), script, *sys.argv[1:]])
+    return f"make bench  (runs `{cmd}`)" if os.environ.get("MAKELEVEL") else cmd
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _commit() -> str:
+    try:
+        done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, cwd=ROOT, check=True)
+        return done.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def machine() -> list[tuple[str, str]]:
+    """What the figures were measured on."""
+    try:
+        import SimpleITK as sitk
+
+        sitk_version = sitk.Version_VersionString()
+    except ImportError:
+        sitk_version = "not installed"
+    import scipy
+
+    usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return [
+        ("platform", platform.platform()),
+        ("CPU", f"{_cpu_model()} ({os.cpu_count()} logical CPUs, {usable} usable)"),
+        ("Python", platform.python_version()),
+        ("numpy / scipy", f"{np.__version__} / {scipy.__version__}"),
+        ("OpenCV", f"{cv2.__version__} ({cv2.getNumThreads()} threads)"),
+        ("SimpleITK", sitk_version),
+        ("jacreg", f"{jacreg.__version__} (commit {_commit()}; uncommitted edits not tracked)"),
+        ("load average at start", _load()),
+    ]
+
+
+def _load() -> str:
+    """1/5/15-minute load averages: other work on the machine slows every figure."""
+    try:
+        return " / ".join(f"{v:.2f}" for v in os.getloadavg())
+    except OSError:
+        return "unknown"
+
+
+def quality_section(data: dict[str, Any]) -> list[str]:
+    """The quality tables of ``results.md``."""
+    s: Settings = data["settings"]
+    sizes = s.quality_sizes
+    cap = ("none" if s.quality_cap is None else
+           f"`stop.max_iterations: {s.quality_cap}` per cycle for the Jacobian variants that "
+           "do not set it (the default is 500)")
+    lines = ["## 1. Quality on the ground-truth samples", "",
+             f"{len(data['entries'])} pairs of `samples/manifest.json` (sizes "
+             f"{', '.join(map(str, sizes))} px; pairs "
+             f"{', '.join(sorted({e['pair'] for e in data['entries']}))}) x {len(VARIANTS)} "
+             f"variants, in a pool of {data['jobs']} worker processes with one OpenCV / "
+             f"SimpleITK thread each. Iteration cap: {cap}. EPE is the mean end-point error "
+             "(px) over the interior (10 % border left out); the EPE ratio divides it by the "
+             "identity's EPE (1 = no better than not moving, 0 = exact). NCC is measured "
+             "between the reference and the carried matching image. Per-run rows: "
+             f"`{data['csv_name']}`.", "", "Variants (overrides of `jacreg.register`):", ""]
+    lines += table(["variant", "overrides"],
+                   [[n, f"`{json.dumps(o)}`"] for n, o in VARIANTS.items()])
+    lines += ["", "### Summary per variant", ""]
+    header = ["variant", "runs", "mean EPE px", "mean EPE ratio",
+              *[f"ratio {z} px" for z in sizes], "mean NCC after", "max fold fraction",
+              "mean wall s", "runs at cap"]
+    rows = []
+    for item in data["summary"]:
+        if not item["runs"]:
+            rows.append([item["variant"], f"0 ({item['errors']} errors)"] + ["–"] *
+                        (len(header) - 2))
+            continue
+        runs = f"{item['runs']}" + (f" ({item['errors']} errors)" if item["errors"] else "")
+        rows.append([item["variant"], runs, _fmt(item["epe_mean"]), _fmt(item["epe_ratio"]),
+                     *[_fmt(item[f"ratio_{z}"]) for z in sizes], _fmt(item["ncc_after"]),
+                     _fmt(item["fold_max"], 4), _fmt(item["wall_mean"], 2), item["capped"]])
+    lines += table(header, rows)
+    lines += ["", *verdict(data["summary"]), ""]
+    lines += ["### EPE ratio per sample", "", "Lowest of each row in bold.", ""]
+    lines += per_sample_matrix(data["rows"], data["entries"])
+    lines += ["", "<details><summary>Every run</summary>", ""]
+    lines += table(["variant", "sample", "EPE px", "EPE ratio", "NCC after", "fold fraction",
+                    "iterations", "wall s"],
+                   [[r["variant"], f"{r['size']}/{r['pair']}", _fmt(r["epe_mean"]),
+                     _fmt(r["epe_ratio"]), _fmt(r["ncc_after"]), _fmt(r["fold_fraction"], 4),
+                     _fmt(r["iterations"]), _fmt(r["wall_time_s"], 2)] for r in data["rows"]])
+    lines += ["", "</details>", ""]
+    errors = [r for r in data["rows"] if r["error"]]
+    if errors:
+        lines += ["Failed runs:", ""] + [f"- {r['variant']} {r['size']}/{r['pair']}: "
+                                         f"{r['error']}" for r in errors] + [""]
+    return lines
+
+
+def per_sample_matrix(rows: list[dict], entries: list[dict]) -> list[str]:
+    """Rows = samples, columns = variants, cells = EPE ratio (best in bold)."""
+    index = {(r["variant"], r["size"], r["pair"]): r["epe_ratio"] for r in rows}
+    body = []
+    for e in sorted(entries, key=lambda e: (e["size"], e["pair"])):
+        values = [index.get((v, e["size"], e["pair"])) for v in VARIANTS]
+        finite = [v for v in values if v is not None]
+        best = min(finite) if finite else None
+        cells = [f"**{_fmt(v)}**" if v is not None and v == best else _fmt(v) for v in values]
+        body.append([f"{e['size']}/{e['pair']}", *cells])
+    return table(["sample", *VARIANTS], body)
+
+
+def speed_section(data: dict[str, Any]) -> list[str]:
+    """The speed, comparison, memory and target tables of ``results.md``."""
+    s: Settings = data["settings"]
+    sizes = s.speed_sizes
+    sources = ", ".join(f"{z} px: {src}" for z, src in data["sources"].items())
+    over = ", ".join(f"`{k}: {json.dumps(v)}`" for k, v in SPEED_OVERRIDES.items())
+    lines = ["## 2. Speed", "",
+             f"Pair `{SPEED_PAIR}` ({sources}), default settings with {over} and "
+             f"`stop.max_iterations: {s.speed_iterations}`, so every run does exactly "
+             f"{s.speed_iterations} iterations of one cycle. Runs one at a time in this "
+             "process (all cores available to OpenCV); sizes up to 128 px repeated 3 times, "
+             "the fastest kept. Time is `optimize_time_s` (the cycle loop, including the "
+             "per-iteration figures of `sad.csv`); node-updates/s = nodes x iterations / "
+             "that time.", "", "### Time per iteration (ms)", ""]
+    def grid(key, fmt):
+        return [[m, *[fmt(r[key]) if (r := _speed_row(data, m, z)) else "–" for z in sizes]]
+                for m in MODES]
+    lines += table(["mode", *[f"{z} px" for z in sizes]],
+                   grid("per_iteration_s", lambda v: f"{1e3 * v:.1f}"))
+    lines += ["", "### Node-updates per second (millions)", ""]
+    lines += table(["mode", *[f"{z} px" for z in sizes]],
+                   grid("node_updates_per_s", lambda v: f"{v / 1e6:.2f}"))
+    lines += ["", f"### Full default run beside SimpleITK demons ({data['compare_size']} px, "
+              f"`{SPEED_PAIR}`)", "",
+              "Wall time of `jacreg.register` with no overrides (the whole multi-scale "
+              "schedule, no iteration cap) and with `method: simpleitk-demons`.", ""]
+    lines += table(["run", "wall s", "iterations", "EPE ratio"],
+                   [[r["variant"], _fmt(r.get("wall_time_s"), 2), _fmt(r.get("iterations")),
+                     _fmt(r.get("epe_ratio"))] if not r.get("error") else
+                    [r["variant"], r["error"], "–", "–"] for r in data["compare"]])
+    lines += ["", *memory_lines(data["memory"]), "", "### Targets", ""]
+    lines += table(["target", "threshold", "measured", "verdict"],
+                   [list(t) for t in data["targets"]])
+    return lines + [""]
+
+
+def memory_lines(probe: dict[str, Any] | None) -> list[str]:
+    """The memory paragraph of ``results.md``."""
+    if probe is None:
+        return ["### Peak memory", "", "Not measured."]
+    return [f"### Peak memory ({probe['size']} px default run)", "",
+            "Peak resident set (everything the process holds: numpy, OpenCV, Python) of one "
+            "`jacreg.register` call in a fresh subprocess that had imported jacreg and loaded "
+            f"the pair from .npy files, measured as {probe['how']}. Images: "
+            f"{probe['source']}. Overrides "
+            f"`{json.dumps(probe['overrides'])}` (per cycle; the peak does not grow with the "
+            f"iteration count): {probe['iterations']} iterations in "
+            f"{probe['wall_time_s']:.1f} s.", "",
+            *table(["nodes", "baseline RSS MB", "peak RSS MB", "bytes per node"],
+                   [[probe["nodes"], f"{probe['baseline_rss'] / 2**20:.1f}",
+                     f"{probe['peak_rss'] / 2**20:.1f}", f"{probe['bytes_per_node']:.0f}"]])]
+
+
+def report(data: dict[str, Any]) -> str:
+    """The whole of ``results.md``."""
+    head = ["# jacreg benchmarks", "",
+            f"Made by `{data['command']}` on {data['date']} in {data['elapsed'] / 60:.1f} min"
+            + (" (**--quick smoke run: reduced sizes and iterations**)." if data["quick"]
+               else "."), "", "How to read this file: `docs/benchmarks.md`.", "",
+            "## Machine", ""]
+    head += table(["", ""], [list(item) for item in data["machine"]]
+                  + [["load average at end", data["load_end"]]])
+    return "\n".join([*head, "", *quality_section(data), *speed_section(data)])
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    """The per-run quality rows."""
+    with path.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=QUALITY_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+# ---------------------------------------------------------------------------
+# main
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="smoke run: 32 px samples, small speed sizes, few iterations")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="report path (default benchmarks/results.md; with --quick "
+                             "out/bench-quick/results.md)")
+    parser.add_argument("--csv", type=Path, default=None,
+                        help="per-run quality rows (default quality.csv beside --out)")
+    parser.add_argument("--jobs", type=int, default=2, help="quality worker processes")
+    parser.add_argument("--sizes", type=int, nargs="+", default=None, metavar="PX",
+                        help="sample sizes of the quality table (default: all of the "
+                             "manifest, 32 64 128 256; the 256 px pairs take ~2/3 of the time)")
+    parser.add_argument("--memory-probe", nargs=2, metavar=("FOLDER", "OVERRIDES"),
+                        help=argparse.SUPPRESS)
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    if args.memory_probe:
+        _probe_child(Path(args.memory_probe[0]), args.memory_probe[1])
+        return
+    settings = QUICK if args.quick else FULL
+    if args.sizes:
+        settings = dataclasses.replace(settings, quality_sizes=tuple(sorted(set(args.sizes))))
+    default_out = ROOT / ("out/bench-quick" if args.quick else "benchmarks") / "results.md"
+    out = args.out or default_out
+    csv_path = args.csv or out.with_name("quality.csv")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    data: dict[str, Any] = {"settings": settings, "quick": args.quick, "jobs": args.jobs,
+                            "command": command_line(), "machine": machine(),
+                            "csv_name": os.path.relpath(csv_path, out.parent)}
+    data["date"] = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    data["entries"] = manifest(settings.quality_sizes)
+    log(f"quality: {len(data['entries'])} samples x {len(VARIANTS)} variants")
+    data["rows"] = run_quality(data["entries"], settings.quality_cap, args.jobs)
+    data["summary"] = summarise(data["rows"], settings.quality_sizes)
+    write_csv(csv_path, data["rows"])
+    data["speed"], data["sources"] = run_speed(settings)
+    data["compare_size"] = settings.compare_size
+    data["compare"] = compare_with_demons(settings.compare_size)
+    data["memory"] = run_memory(settings)
+    data["targets"] = evaluate_targets(data)
+    data["elapsed"] = time.perf_counter() - started
+    data["load_end"] = _load()
+    out.write_text(report(data), encoding="utf-8")
+    print("\n".join(table(["target", "threshold", "measured", "verdict"],
+                          [list(t) for t in data["targets"]])))
+    log(f"wrote {out} and {csv_path} in {data['elapsed'] / 60:.1f} min")
+
+
+if __name__ == "__main__":
+    main()
