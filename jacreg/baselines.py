@@ -241,8 +241,9 @@ def register_baseline(
     Returns
     -------
     RegistrationResult
-        With ``decompositions`` empty, one :class:`~jacreg.schedule.CycleSummary`
-        (stop reason = the method's name), and a two-row history: the determinant
+        With no decomposition (``decomposition_first`` is None), one
+        :class:`~jacreg.schedule.CycleSummary` (stop reason = the method's name), and a
+        two-row history: the determinant
         map of the pair before (iteration 0) and after (iteration 1) registration.
 
     Raises
@@ -283,7 +284,6 @@ def register_baseline(
                             covered=np.ones(reference.shape, dtype=bool)),
         det_initial=det_initial,
         det_final=det_final,
-        decompositions=[],
     )
     result.metrics = compute_metrics(
         result,

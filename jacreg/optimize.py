@@ -329,8 +329,9 @@ def node_velocity(
     """The velocity ``v = g + lambda r`` of every node for one iteration.
 
     Then, as configured: Gaussian smoothing of the velocity (fluid) and of the
-    resulting displacement (elastic); nodes are kept on the image; the fold guard. ``decomposition`` is
-    None in global mode; otherwise neighbours across the nullset are decoupled.
+    resulting displacement (elastic); nodes are kept on the image; the fold
+    guard. ``decomposition`` is None in global mode; otherwise neighbours across
+    the nullset are decoupled.
     ``step`` is the nodes' own steps ``g`` if the caller computed them already.
     """
     reg = config.regularization

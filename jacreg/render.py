@@ -18,7 +18,7 @@ from scipy import ndimage
 #: Intensity of reference pixels that no deformed triangle covers.
 FILL_VALUE = 0.0
 _INSIDE_EPS = 1e-9
-_CHUNK = 1 << 22  # candidate pixels per vectorised batch
+_CHUNK = 1 << 18  # candidate pixels per vectorised batch (bounds the temporaries)
 
 
 def mesh_triangles(shape: tuple[int, int]) -> np.ndarray:

@@ -14,7 +14,7 @@ from . import __version__
 from .config import RunConfig, dump_yaml, load_config
 from .errors import ConfigError
 from .io import check_pair, read_field, read_image, staged_folder, write_json, write_png
-from .nullset import crossing_points, label_regions, sign_classes
+from .nullset import crossing_points, sign_classes
 from .plots import (
     checkerboard,
     difference_image,
@@ -61,12 +61,9 @@ def write_history(path: Path, history: list[dict]) -> None:
 
 def write_nodes(path: Path, result: RegistrationResult) -> None:
     """``nodes.npz``: positions, the dense field, and the decomposition per cycle end."""
-    labels, crossings, owners = [], [], []
-    for index, (_, end) in enumerate(result.decompositions):
-        labels.append(label_regions(end.classes)[0])
-        points = crossing_points(end)
-        crossings.append(points)
-        owners.append(np.full(len(points), index, dtype=np.int32))
+    labels = result.cycle_regions
+    crossings = result.cycle_crossings
+    owners = [np.full(len(points), index, dtype=np.int32) for index, points in enumerate(crossings)]
     np.savez_compressed(
         path,
         original=result.original.astype(np.float32),
@@ -91,17 +88,16 @@ def write_pictures(folder: Path, result: RegistrationResult) -> None:
     write_png(folder / "checkerboard.png", checkerboard(ref, warped))
     plot_grid(folder / "grid.png", result.reference_pre, result.final)
     plot_curves(folder / "sad.png", result.history)
-    if result.decompositions:
+    if result.decomposition_first is not None:
         near_zero = result.config.optimize.near_zero
-        first, _ = result.decompositions[0]
-        _, last = result.decompositions[-1]
+        first = result.decomposition_first
         final_classes = sign_classes(result.det_final, near_zero)
         plot_sign_classes(folder / "jacobian.png", [
             ("first iteration", first.positions, first.classes, crossing_points(first)),
-            ("last iteration", result.final, final_classes, crossing_points(last)),
+            ("last iteration", result.final, final_classes, result.cycle_crossings[-1]),
         ])
-        labels, count = label_regions(last.classes)
-        plot_regions(folder / "regions.png", labels, count)
+        labels = result.cycle_regions[-1]
+        plot_regions(folder / "regions.png", labels, int(labels.max()))
         try:
             from .csp import plot_csp
         except ImportError:  # the continuous scatterplot is optional

@@ -25,7 +25,7 @@ from .metrics import (
     mutual_information,
     ncc,
 )
-from .nullset import Decomposition
+from .nullset import Decomposition, crossing_points, label_regions
 from .optimize import CycleResult, IterationRecord, fold_fraction, identity_positions, run_cycle
 from .preprocess import blur_pair, diffuse_pair
 from .render import Rendering, render
@@ -41,6 +41,38 @@ class CycleSummary:
     iterations: int
     stop_reason: str
     optimize_time_s: float
+
+
+@dataclass
+class CycleEnd:
+    """What is kept of each cycle: its end state and its log (big arrays are dropped)."""
+
+    blur: int
+    positions: np.ndarray  # (H, W, 2)
+    records: list[IterationRecord]
+    stop_reason: str
+    optimize_time_s: float
+    region_labels: np.ndarray  # (H, W) int32, same-sign regions at the cycle's end
+    crossings: np.ndarray  # (N, 2) boundary nodes at the cycle's end
+    snapshots: list[tuple[int, np.ndarray]]
+
+    @property
+    def iterations(self) -> int:
+        return self.records[-1].iteration if self.records else 0
+
+
+@dataclass
+class ScheduleOutcome:
+    """The multi-scale driver's result: every cycle's end, the first and last states."""
+
+    cycles: list[CycleEnd]
+    det_initial: np.ndarray
+    det_final: np.ndarray
+    decomposition_first: Decomposition
+    decomposition_last: Decomposition
+    preprocessed: tuple[np.ndarray, np.ndarray]  # the last cycle's pair
+    fields: Any  # the last cycle's ReferenceFields and NodeFeatures
+    nodes: Any
 
 
 @dataclass
@@ -74,7 +106,10 @@ class RegistrationResult:
     rendering: Rendering
     det_initial: np.ndarray
     det_final: np.ndarray
-    decompositions: list[tuple[Decomposition, Decomposition]]
+    decomposition_first: Decomposition | None = None
+    decomposition_last: Decomposition | None = None
+    cycle_regions: list[np.ndarray] = field(default_factory=list)
+    cycle_crossings: list[np.ndarray] = field(default_factory=list)
     snapshots: list[tuple[int, np.ndarray]] = field(default_factory=list)
     metrics: dict[str, Any] = field(default_factory=dict)
 
@@ -104,19 +139,19 @@ def run_schedule(
     *,
     solver: CycleSolver = run_cycle,
     progress: bool = False,
-) -> tuple[list[CycleResult], list[int], tuple[np.ndarray, np.ndarray], Any]:
+) -> ScheduleOutcome:
     """Run the cycles of the blur schedule, each from the previous cycle's positions.
 
-    Returns the cycle results, the blur counts, the last cycle's preprocessed
-    pair, and the last cycle's (fields, nodes) for the final SAD figures.
+    Each cycle re-preprocesses the pair at its blur count and re-reads the
+    nodes' matching gradients; only the end state of each cycle is kept, so
+    memory does not grow with the number of cycles.
     """
     schedule = blur_schedule(config)
     diffused = diffuse_pair(reference, matching, config.preprocess)
     positions = identity_positions(reference.shape)
-    results: list[CycleResult] = []
+    ends: list[CycleEnd] = []
     bar = _progress_bar(progress, len(schedule))
-    last = None
-    pre = (reference, matching)
+    first = None
     try:
         for index, blur in enumerate(schedule):
             pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
@@ -134,15 +169,23 @@ def run_schedule(
                 fields, nodes, positions, config.optimize, config.stop, config.mode,
                 snapshot_every=config.output.snapshots, on_iteration=tick,
             )
-            results.append(cycle)
+            if first is None:
+                first = (cycle.det_initial, cycle.decomposition_initial)
+            labels, _ = label_regions(cycle.decomposition_final.classes)
+            ends.append(CycleEnd(blur, cycle.positions, cycle.records, cycle.stop_reason,
+                                 cycle.optimize_time_s, labels,
+                                 crossing_points(cycle.decomposition_final), cycle.snapshots))
             positions = cycle.positions
-            last = (fields, nodes)
             if bar is not None:
                 bar.update(1)
     finally:
         if bar is not None:
             bar.close()
-    return results, schedule, pre, last
+    return ScheduleOutcome(
+        cycles=ends, det_initial=first[0], det_final=cycle.det_final,
+        decomposition_first=first[1], decomposition_last=cycle.decomposition_final,
+        preprocessed=pre, fields=fields, nodes=nodes,
+    )
 
 
 def register(
@@ -190,44 +233,44 @@ def register(
 
         return register_baseline(reference, matching, config, ground_truth=ground_truth,
                                  started=started)
-    cycles, schedule, pre, (fields, nodes) = run_schedule(
-        reference, matching, config, progress=progress
-    )
+    outcome = run_schedule(reference, matching, config, progress=progress)
+    cycles = outcome.cycles
     original = identity_positions(reference.shape)
     final = cycles[-1].positions
     rendering = render(matching, final)
     history = []
+    snapshots = []
     offset = 0
-    for index, (cycle, blur) in enumerate(zip(cycles, schedule, strict=True)):
+    for index, cycle in enumerate(cycles):
         for record in cycle.records:
-            row = {"cycle": index, "blur": blur, "iteration": record.iteration,
+            row = {"cycle": index, "blur": cycle.blur, "iteration": record.iteration,
                    "total_iteration": offset + record.iteration}
             row.update({k: v for k, v in vars(record).items() if k != "iteration"})
             history.append(row)
-        offset += cycle.iterations
-    snapshots = []
-    offset = 0
-    for cycle in cycles:
         snapshots.extend((offset + it, pos) for it, pos in cycle.snapshots)
         offset += cycle.iterations
+    fields, nodes = outcome.fields, outcome.nodes
     at_start = evaluate(fields, nodes, original, config.optimize)
     at_end = evaluate(fields, nodes, final, config.optimize)
     result = RegistrationResult(
         config=config,
         reference=reference,
         matching=matching,
-        reference_pre=pre[0],
-        matching_pre=pre[1],
+        reference_pre=outcome.preprocessed[0],
+        matching_pre=outcome.preprocessed[1],
         original=original,
         final=final,
         cycle_positions=[c.positions for c in cycles],
-        cycles=[CycleSummary(b, c.iterations, c.stop_reason, c.optimize_time_s)
-                for c, b in zip(cycles, schedule, strict=True)],
+        cycles=[CycleSummary(c.blur, c.iterations, c.stop_reason, c.optimize_time_s)
+                for c in cycles],
         history=history,
         rendering=rendering,
-        det_initial=cycles[0].det_initial,
-        det_final=cycles[-1].det_final,
-        decompositions=[(c.decomposition_initial, c.decomposition_final) for c in cycles],
+        det_initial=outcome.det_initial,
+        det_final=outcome.det_final,
+        decomposition_first=outcome.decomposition_first,
+        decomposition_last=outcome.decomposition_last,
+        cycle_regions=[c.region_labels for c in cycles],
+        cycle_crossings=[c.crossings for c in cycles],
         snapshots=snapshots,
     )
     result.metrics = compute_metrics(

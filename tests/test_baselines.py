@@ -63,7 +63,7 @@ def test_register_returns_a_complete_result(method, shifted_pair):
     result = jacreg.register(reference, matching, {"method": method}, ground_truth=truth)
     assert result.field.dtype == np.float32 and result.field.shape == (64, 64, 2)
     assert result.rendering.covered.all()
-    assert result.decompositions == []
+    assert result.decomposition_first is None
     assert [c.stop_reason for c in result.cycles] == [method]
     assert [row["iteration"] for row in result.history] == [0, 1]
     assert result.history[1]["sad"] < result.history[0]["sad"]

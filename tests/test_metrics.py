@@ -29,7 +29,7 @@ def result_with_field(field: np.ndarray) -> RegistrationResult:
         cycles=[CycleSummary(0, 0, "test", 0.0)], history=[],
         rendering=Rendering(warped=image, field=field.astype(np.float32),
                             covered=np.ones(SHAPE, dtype=bool)),
-        det_initial=np.zeros(SHAPE), det_final=np.zeros(SHAPE), decompositions=[],
+        det_initial=np.zeros(SHAPE), det_final=np.zeros(SHAPE),
     )
 
 
