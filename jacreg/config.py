@@ -66,13 +66,17 @@ class MultiscaleConfig(_Section):
 class RegularizationConfig(_Section):
     weight: float = Field(1.0, ge=0, description="lambda: weight of the neighbour term (0 = off).")
     kind: Literal["neighbour-average", "gaussian", "spring"] = Field(
-        "neighbour-average",
+        "gaussian",
         description="Thesis 8-neighbour weighted average, Gaussian smoothing, or springs.",
     )
     distance: bool = Field(True, description="Use the distance weight 1/|p_n - p_k|.")
     information: bool = Field(True, description="Use the information weight |gM_n|/|d_n|.")
     fluid_sigma: float = Field(0.0, ge=0, description="Gaussian sigma (px) on the step field.")
-    elastic_sigma: float = Field(0.0, ge=0, description="Gaussian sigma (px) on the displacement.")
+    elastic_sigma: float = Field(1.5, ge=0, description="Gaussian sigma (px) on the displacement.")
+    scale_with_blur: bool = Field(
+        True,
+        description="Widen both sigmas by the blur of each cycle: sqrt(sigma^2 + B/2).",
+    )
     spring_stiffness: float = Field(
         0.5, ge=0, le=1, description="Spring kind: pull toward the neighbours' mean offset."
     )
@@ -87,14 +91,14 @@ class OptimizeConfig(_Section):
         THESIS_DAMPING, ge=0, description="d_ref of w_d = min(|d|/d_ref, 1); 0 disables damping."
     )
     objective: Literal["determinant", "normalized-determinant", "ngf"] = Field(
-        "determinant",
+        "ngf",
         description="Cost per node: det, det of edge-normalised gradients, or NGF 1 - cos^2.",
     )
     edge_eps: float = Field(
-        0.01, gt=0, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
+        0.03, gt=0, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
     )
     intensity_weight: float = Field(
-        0.0, ge=0, description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
+        100.0, ge=0, description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
     )
     plateau_threshold: float = Field(
         0.0, ge=0, description="Gradient norm below which a position neither attracts nor holds."
@@ -144,9 +148,11 @@ PRESETS: dict[str, dict[str, Any]] = {
             "perona_malik": {"conductance": 0.2, "conductance_scale": "absolute"},
             "blur": {"count": 32},
         },
-        "multiscale": {"enabled": True, "schedule": "linear"},
+        "multiscale": {"enabled": True, "schedule": "linear", "step": None},
+        "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3},
         "optimize": {
             "objective": "determinant",
+            "step": 0.5,
             "damping": THESIS_DAMPING,
             "plateau_threshold": 0.0,
             "intensity_weight": 0.0,
@@ -159,6 +165,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "information": True,
                 "fluid_sigma": 0.0,
                 "elastic_sigma": 0.0,
+                "scale_with_blur": False,
             },
         },
     },

@@ -329,7 +329,7 @@ def node_velocity(
     """The velocity ``v = g + lambda r`` of every node for one iteration.
 
     Then, as configured: Gaussian smoothing of the velocity (fluid) and of the
-    resulting displacement (elastic); nodes are kept on the image; the fold
+    resulting displacement (elastic); nodes are kept near the image; the fold
     guard. ``decomposition`` is None in global mode; otherwise neighbours across
     the nullset are decoupled.
     ``step`` is the nodes' own steps ``g`` if the caller computed them already.
@@ -353,15 +353,17 @@ def node_velocity(
 
 
 def keep_inside(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-    """Shorten steps so that every node stays on the reference image ``[0, W-1] x [0, H-1]``.
+    """Shorten steps so that no node leaves the reference image by more than a margin.
 
     Outside the image the sampled fields are the replicated border, whose
-    direction field can carry a node away for ever.
+    direction field can carry a node away for ever. The margin (a tenth of each
+    side, at least 2 px) lets border nodes follow content that moves out.
     """
     h, w = positions.shape[:2]
+    margin_x, margin_y = max(2.0, 0.1 * w), max(2.0, 0.1 * h)
     target = positions + velocity
-    np.clip(target[..., 0], 0, w - 1, out=target[..., 0])
-    np.clip(target[..., 1], 0, h - 1, out=target[..., 1])
+    np.clip(target[..., 0], -margin_x, w - 1 + margin_x, out=target[..., 0])
+    np.clip(target[..., 1], -margin_y, h - 1 + margin_y, out=target[..., 1])
     return target - positions
 
 

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .config import RunConfig, blur_schedule, resolve
+from .config import OptimizeConfig, RunConfig, blur_schedule, resolve
 from .io import check_pair
 from .jacobian import evaluate, node_features, reference_fields
 from .metrics import (
@@ -132,6 +132,24 @@ def _progress_bar(enabled: bool, cycles: int):
     return tqdm(total=cycles, desc="jacreg", unit="cycle", leave=False, dynamic_ncols=True)
 
 
+def cycle_settings(config: RunConfig, blur: int) -> OptimizeConfig:
+    """The ``optimize`` section for one cycle.
+
+    With ``regularization.scale_with_blur`` the smoothing sigmas grow with the
+    cycle's blur: ``B`` passes of the 3x3 Gaussian have variance ``B / 2`` px^2,
+    so the regularizer is ``sqrt(sigma^2 + B / 2)`` wide, coarse at coarse cycles.
+    """
+    reg = config.optimize.regularization
+    if not reg.scale_with_blur or blur == 0:
+        return config.optimize
+    widened = {
+        name: float(np.sqrt(getattr(reg, name) ** 2 + blur / 2.0)) if getattr(reg, name) > 0
+        else 0.0
+        for name in ("fluid_sigma", "elastic_sigma")
+    }
+    return config.optimize.model_copy(update={"regularization": reg.model_copy(update=widened)})
+
+
 def run_schedule(
     reference: np.ndarray,
     matching: np.ndarray,
@@ -166,7 +184,7 @@ def run_schedule(
                     bar.refresh()
 
             cycle = solver(
-                fields, nodes, positions, config.optimize, config.stop, config.mode,
+                fields, nodes, positions, cycle_settings(config, blur), config.stop, config.mode,
                 snapshot_every=config.output.snapshots, on_iteration=tick,
             )
             if first is None:

@@ -41,7 +41,7 @@ def test_sampled_determinant_at_identity_equals_the_distribution():
     rng = np.random.default_rng(0)
     ref = rng.random((12, 14))
     mat = rng.random((12, 14))
-    config = OptimizeConfig()
+    config = OptimizeConfig(objective="determinant", intensity_weight=0.0)
     ev = evaluate(reference_fields(ref, config), node_features(mat, config),
                   identity_positions(ref.shape), config)
     expected = determinant_map(image_gradient(ref), image_gradient(mat))
@@ -61,7 +61,7 @@ def test_descent_direction_is_unit_or_zero():
 
 def test_ngf_cost_is_zero_for_parallel_edges_and_high_on_plateau():
     ref, _ = _ramps(0.05, 0.02, 0, 0)
-    config = OptimizeConfig(objective="ngf", edge_eps=1e-4)
+    config = OptimizeConfig(objective="ngf", edge_eps=1e-4, intensity_weight=0.0)
     nodes = node_features(-2 * ref, config)
     ev = evaluate(reference_fields(ref, config), nodes, identity_positions(ref.shape), config)
     np.testing.assert_allclose(ev.cost, 0.0, atol=1e-4)

@@ -73,7 +73,10 @@ def test_local_rigid_decouples_regions_and_global_does_not():
     signs and crossings stay) but changes the node's own step. In the local
     modes no node outside the region may notice; in global mode its neighbours do.
     """
-    config = OptimizeConfig(fold_guard=False)
+    config = OptimizeConfig.model_validate({
+        "objective": "determinant", "intensity_weight": 0.0, "fold_guard": False,
+        "regularization": {"kind": "neighbour-average", "elastic_sigma": 0.0},
+    })
     fields, nodes, (ref_x, ref_y) = _sample_setup(config)
     start = identity_positions(nodes.m_x.shape)
     current = evaluate(fields, nodes, start, config)
@@ -99,7 +102,7 @@ def test_local_rigid_decouples_regions_and_global_does_not():
 
 @pytest.mark.parametrize(("mode", "frozen"), [("local-rigid", True), ("local-non-rigid", False)])
 def test_rigid_freezes_crossings_and_non_rigid_moves_them(mode, frozen):
-    config = OptimizeConfig()
+    config = OptimizeConfig(objective="determinant", intensity_weight=0.0)
     fields, nodes, _ = _sample_setup(config)
     cycle = run_cycle(fields, nodes, identity_positions(nodes.m_x.shape), config,
                       StopConfig(max_iterations=15, patience=1000, tol=0.0), mode)

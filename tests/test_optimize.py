@@ -26,7 +26,7 @@ def _pair(name="phantom_rot10"):
 
 def test_one_rk4_step_lowers_the_determinant_on_a_smooth_pair(smooth_pair):
     ref, mat = smooth_pair
-    config = OptimizeConfig(step=0.1, damping=0.0)
+    config = OptimizeConfig(step=0.1, damping=0.0, objective="determinant", intensity_weight=0.0)
     fields, nodes = reference_fields(ref, config), node_features(mat, config)
     start = identity_positions(ref.shape)
     before = evaluate(fields, nodes, start, config)
@@ -39,7 +39,7 @@ def test_one_rk4_step_lowers_the_determinant_on_a_smooth_pair(smooth_pair):
 
 def test_step_length_is_h_for_undamped_nodes(smooth_pair):
     ref, mat = smooth_pair
-    config = OptimizeConfig(step=0.3, damping=0.0)
+    config = OptimizeConfig(step=0.3, damping=0.0, objective="determinant")
     fields, nodes = reference_fields(ref, config), node_features(mat, config)
     start = identity_positions(ref.shape)
     step = gradient_step(fields, nodes, start, evaluate(fields, nodes, start, config), config)
