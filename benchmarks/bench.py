@@ -54,7 +54,32 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "thesis global": {"preset": "thesis", "mode": "global"},
     "thesis local-rigid": {"preset": "thesis", "mode": "local-rigid"},
     "thesis local-non-rigid": {"preset": "thesis", "mode": "local-non-rigid"},
+    # each option of METHOD section 9, one at a time against the thesis preset
+    "thesis + normalised determinant": {"preset": "thesis",
+                                        "optimize.objective": "normalized-determinant",
+                                        "optimize.edge_eps": 0.03},
+    "thesis + NGF cost": {"preset": "thesis", "optimize.objective": "ngf",
+                          "optimize.edge_eps": 0.03},
+    "thesis + intensity term": {"preset": "thesis", "optimize.intensity_weight": 100.0},
+    "thesis + plateau threshold": {"preset": "thesis", "optimize.plateau_threshold": 0.005},
+    "thesis + fluid smoothing 2 px": {"preset": "thesis",
+                                      "optimize.regularization.kind": "gaussian",
+                                      "optimize.regularization.fluid_sigma": 2.0},
+    "thesis + elastic smoothing 2 px": {"preset": "thesis",
+                                        "optimize.regularization.kind": "gaussian",
+                                        "optimize.regularization.elastic_sigma": 2.0},
+    "thesis + springs": {"preset": "thesis", "optimize.regularization.kind": "spring"},
+    "thesis + fold guard": {"preset": "thesis", "optimize.fold_guard": True},
+    "thesis + adaptive step": {"preset": "thesis", "optimize.adaptive_step": True},
+    "thesis, single scale": {"preset": "thesis", "multiscale.enabled": False},
+    # the chosen defaults, and each of their ingredients taken away
     "default": {},
+    "default local-rigid": {"mode": "local-rigid"},
+    "default local-non-rigid": {"mode": "local-non-rigid"},
+    "default, determinant cost": {"optimize.objective": "determinant"},
+    "default, no intensity term": {"optimize.intensity_weight": 0.0},
+    "default, fixed sigma": {"optimize.regularization.scale_with_blur": False},
+    "default, single scale": {"multiscale.enabled": False},
     "opencv-dis": {"method": "opencv-dis"},
     "opencv-farneback": {"method": "opencv-farneback"},
     "simpleitk-demons": {"method": "simpleitk-demons"},
@@ -95,7 +120,7 @@ class Settings:
     memory_cap: int
 
 
-FULL = Settings(quality_sizes=(32, 64, 128, 256), quality_cap=200,
+FULL = Settings(quality_sizes=(32, 64, 128), quality_cap=None,
                 speed_sizes=(64, 128, 256, 512, 1024), speed_iterations=20,
                 compare_size=256, memory_size=1024, memory_cap=3)
 QUICK = Settings(quality_sizes=(32,), quality_cap=30, speed_sizes=(64, 128),

@@ -228,12 +228,32 @@ def _boundary_weight(classes, neighbour, det_k, det_n, fx, fy, fnx, fny, px, py)
     return weight
 
 
-def smooth_field(vectors: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian smoothing of a ``(H, W, 2)`` field, each component, border replicated."""
+def smooth_field(vectors: np.ndarray, sigma: float,
+                 classes: np.ndarray | None = None) -> np.ndarray:
+    """Gaussian smoothing of a ``(H, W, 2)`` field, each component, border replicated.
+
+    With ``classes`` (the local modes) each sign class is smoothed on its own by
+    normalised convolution, ``G * (v m_c) / G * m_c`` for the mask ``m_c`` of
+    class ``c``, so no node is moved by nodes on the other side of the nullset.
+    """
     if sigma <= 0:
         return vectors
-    return cv2.GaussianBlur(vectors, (0, 0), sigmaX=sigma, sigmaY=sigma,
-                            borderType=cv2.BORDER_REPLICATE)
+
+    def blur(a):
+        return cv2.GaussianBlur(a, (0, 0), sigmaX=sigma, sigmaY=sigma,
+                                borderType=cv2.BORDER_REPLICATE)
+
+    if classes is None:
+        return blur(vectors)
+    out = np.empty_like(vectors)
+    for value in (-1, 0, 1):
+        mask = classes == value
+        if not mask.any():
+            continue
+        weight = blur(mask.astype(np.float32))
+        total = blur(vectors * mask[..., None].astype(np.float32))
+        out[mask] = total[mask] / np.maximum(weight[mask], np.float32(1e-12))[:, None]
+    return out
 
 
 def triangle_areas(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -341,10 +361,11 @@ def node_velocity(
     if reg.weight > 0 and reg.kind != "gaussian":
         term = neighbour_term(step, positions, current, nodes, config, decomposition)
         velocity = step + np.float32(reg.weight) * term
-    velocity = smooth_field(velocity, reg.fluid_sigma)
+    classes = decomposition.classes if decomposition is not None else None
+    velocity = smooth_field(velocity, reg.fluid_sigma, classes)
     if reg.elastic_sigma > 0:
         grid = identity_positions(positions.shape[:2]) if grid is None else grid
-        target = grid + smooth_field(positions + velocity - grid, reg.elastic_sigma)
+        target = grid + smooth_field(positions + velocity - grid, reg.elastic_sigma, classes)
         velocity = target - positions
     velocity = keep_inside(positions, velocity)
     if config.fold_guard:

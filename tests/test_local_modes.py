@@ -125,3 +125,19 @@ def test_modes_differ_and_region_counts_are_logged():
         assert all(row["regions"] > 0 for row in result.history)
     assert not np.allclose(finals["global"], finals["local-rigid"])
     assert not np.allclose(finals["local-rigid"], finals["local-non-rigid"])
+
+
+def test_gaussian_smoothing_is_decoupled_by_sign_class():
+    from jacreg.optimize import smooth_field
+
+    classes = np.ones((20, 20), dtype=np.int8)
+    classes[:, 10:] = -1
+    field = np.random.default_rng(0).normal(size=(20, 20, 2)).astype(np.float32)
+    changed = field.copy()
+    changed[:, :10] += 5.0  # only the positive class
+    a = smooth_field(field, 2.0, classes)
+    b = smooth_field(changed, 2.0, classes)
+    np.testing.assert_array_equal(a[:, 10:], b[:, 10:])
+    assert not np.allclose(a[:, :10], b[:, :10])
+    # without classes the change leaks across
+    assert not np.allclose(smooth_field(field, 2.0)[:, 10:], smooth_field(changed, 2.0)[:, 10:])
