@@ -68,3 +68,13 @@ def test_defaults_beat_the_identity_without_folds(folder):
     result = jacreg.register(reference, matching, ground_truth=np.load(folder / "field.npy"))
     assert result.metrics["epe_mean"] < result.metrics["epe_identity"]
     assert result.metrics["fold_fraction"] == 0.0
+
+
+@pytest.mark.parametrize("folder", [f for f in GROUND_TRUTH if f.parts[-2] in {"32", "64"}],
+                         ids=lambda p: f"{p.parts[-2]}-{p.parts[-1]}")
+def test_smoothing_regularizer_alone_leaves_no_fold(folder):
+    # the fold guard off: coherence comes from the Gaussian regularizer itself
+    reference = read_image(folder / "reference.png")
+    matching = read_image(folder / "matching.png")
+    result = jacreg.register(reference, matching, {"optimize.fold_guard": False})
+    assert result.metrics["fold_fraction"] == 0.0
