@@ -357,6 +357,76 @@ def compare_with_demons(size: int) -> list[dict[str, Any]]:
     return rows
 
 
+def time_per_run(sizes: tuple[int, ...]) -> list[dict[str, Any]]:
+    """Wall time of one whole run of the defaults and of each baseline, per size."""
+    rows = []
+    for size in sizes:
+        entry = {"reference": f"{size}/{SPEED_PAIR}/reference.png",
+                 "matching": f"{size}/{SPEED_PAIR}/matching.png",
+                 "field": f"{size}/{SPEED_PAIR}/field.npy"}
+        ref, mat, truth = load_sample(entry)
+        for name in ("default", "opencv-dis", "opencv-farneback", "simpleitk-demons"):
+            overrides = VARIANTS[name]
+            started = time.perf_counter()
+            try:
+                metrics = jacreg.register(ref, mat, overrides, ground_truth=truth).metrics
+            except Exception as exc:  # noqa: BLE001 - e.g. SimpleITK missing
+                rows.append({"size": size, "variant": name, "error": str(exc)})
+                continue
+            rows.append({"size": size, "variant": name,
+                         "wall_time_s": time.perf_counter() - started,
+                         "epe_ratio": metrics.get("epe_ratio"), "error": None})
+    return rows
+
+
+def decomposition_cost(size: int = 256, repeats: int = 10) -> dict[str, float]:
+    """Time of one nullset decomposition (classes, crossings, regions) vs one optimization step.
+
+    On the phantom pair at ``size`` px with the thesis settings (where the
+    decomposition matters), blur 2, nodes at the identity: the decomposition of
+    a local-non-rigid iteration against the step (``node_velocity``) of global mode.
+    """
+    from jacreg.config import resolve
+    from jacreg.jacobian import evaluate, node_features, reference_fields
+    from jacreg.nullset import count_crossings, crossing_points, decompose, label_regions
+    from jacreg.optimize import identity_positions, node_velocity
+    from jacreg.preprocess import gaussian_blur
+
+    ref, mat, _ = phantom_pair(size)
+    config = resolve({"preset": "thesis"}).optimize
+    fields = reference_fields(gaussian_blur(ref, 2), config)
+    nodes = node_features(gaussian_blur(mat, 2), config)
+    positions = identity_positions(ref.shape)
+    current = evaluate(fields, nodes, positions, config)
+
+    def decomposition():
+        parts = decompose(current.det, positions, config.near_zero)
+        label_regions(parts.classes)
+        count_crossings(parts.classes)
+        return parts
+
+    parts = decomposition()
+
+    def best(func) -> float:
+        func()
+        times = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            func()
+            times.append(time.perf_counter() - started)
+        return min(times)
+
+    return {
+        "size": size,
+        "decomposition_s": best(decomposition),
+        "crossing_points_s": best(lambda: crossing_points(parts)),
+        "step_global_s": best(lambda: node_velocity(fields, nodes, positions, current, config,
+                                                    None)),
+        "step_local_s": best(lambda: node_velocity(fields, nodes, positions, current, config,
+                                                   parts)),
+    }
+
+
 def memory_probe(folder: Path, overrides: dict[str, Any]) -> dict[str, Any]:
     """Peak resident memory of one ``register`` call in a fresh process, above its baseline.
 
@@ -490,6 +560,16 @@ def _speed_row(data, mode, size):
 
 
 #: The targets of issue 5 (on 2 cores), each evaluated from the measured figures.
+def _decomposition(data):
+    cost = data.get("decomposition")
+    if not cost:
+        return None
+    extra = cost["decomposition_s"] + cost["step_local_s"] - cost["step_global_s"]
+    ratio = extra / cost["step_global_s"]
+    return ratio, (f"{1e3 * extra:.1f} ms vs {1e3 * cost['step_global_s']:.1f} ms "
+                   f"({ratio:.2f}x)")
+
+
 TARGETS = [
     Target("global node-updates/s at 512 px", ">= 10 M/s", _rate("global", 512),
            lambda v: v >= 10e6),
@@ -501,6 +581,8 @@ TARGETS = [
            lambda v: v <= 1.0),
     Target("peak memory of a default run at 1024 px", "<= 300 B/node", _memory,
            lambda v: v <= 300.0),
+    Target("decomposition (+ boundary nodes) per iteration vs the step, 256 px", "<= 1x",
+           _decomposition, lambda v: v <= 1.0),
 ]
 
 
@@ -698,6 +780,32 @@ def speed_section(data: dict[str, Any]) -> list[str]:
                    [[r["variant"], _fmt(r.get("wall_time_s"), 2), _fmt(r.get("iterations")),
                      _fmt(r.get("epe_ratio"))] if not r.get("error") else
                     [r["variant"], r["error"], "–", "–"] for r in data["compare"]])
+    lines += ["", "### Time per run beside the baselines", "",
+              f"Wall time of one whole `jacreg.register` call on `{SPEED_PAIR}` (defaults, "
+              "full multi-scale schedule) and of each baseline.", ""]
+    per_run = data.get("per_run", [])
+    run_sizes = sorted({r["size"] for r in per_run})
+    names = list(dict.fromkeys(r["variant"] for r in per_run))
+    cell = {(r["size"], r["variant"]): r for r in per_run}
+    lines += table(["run", *[f"{z} px: s (EPE ratio)" for z in run_sizes]],
+                   [[name, *[(f"{cell[(z, name)]['wall_time_s']:.2f} "
+                              f"({_fmt(cell[(z, name)]['epe_ratio'])})")
+                             if not cell[(z, name)].get("error") else "error"
+                             for z in run_sizes]] for name in names])
+    cost = data.get("decomposition")
+    if cost:
+        lines += ["", f"### Nullset decomposition vs optimization step ({cost['size']} px)", "",
+                  "Best of 10 on the phantom pair, thesis settings, blur 2 "
+                  "(`decomposition_cost` in this script). The decomposition is what "
+                  "local-non-rigid mode recomputes every iteration: sign classes, crossed "
+                  "connections and region labels.", ""]
+        lines += table(["part", "ms"], [
+            ["decomposition (classes, crossings, regions)", f"{1e3 * cost['decomposition_s']:.1f}"],
+            ["crossing points (for the pictures only)", f"{1e3 * cost['crossing_points_s']:.1f}"],
+            ["optimization step, global", f"{1e3 * cost['step_global_s']:.1f}"],
+            ["optimization step, local (with boundary nodes)",
+             f"{1e3 * cost['step_local_s']:.1f}"],
+        ])
     lines += ["", *memory_lines(data["memory"]), "", "### Targets", ""]
     lines += table(["target", "threshold", "measured", "verdict"],
                    [list(t) for t in data["targets"]])
@@ -788,6 +896,8 @@ def main(argv: list[str] | None = None) -> None:
     data["speed"], data["sources"] = run_speed(settings)
     data["compare_size"] = settings.compare_size
     data["compare"] = compare_with_demons(settings.compare_size)
+    data["per_run"] = time_per_run((32, 128, 256) if not args.quick else (32,))
+    data["decomposition"] = decomposition_cost(256 if not args.quick else 64)
     data["memory"] = run_memory(settings)
     data["targets"] = evaluate_targets(data)
     data["elapsed"] = time.perf_counter() - started

@@ -1,17 +1,9 @@
-# A multi-scale run on a bundled 32x32 pair (phantom rotated by 5 degrees).
-# Image paths are relative to this file's folder.
-reference: ../samples/32/phantom_rot05/reference.png
-matching: ../samples/32/phantom_rot05/matching.png
-ground_truth: ../samples/32/phantom_rot05/field.npy
+# A run on a bundled 32x32 pair: the phantom and a copy rotated by 10 degrees.
+# Image paths are relative to this file's folder. Every other key takes its
+# default (see the README's config reference); `jacreg validate` shows them all.
+reference: ../samples/32/phantom_rot10/reference.png
+matching: ../samples/32/phantom_rot10/matching.png
+ground_truth: ../samples/32/phantom_rot10/field.npy
 mode: global
-preprocess:
-  perona_malik:
-    iterations: 10
-    conductance: 0.2
-  blur:
-    count: 16
-multiscale:
-  enabled: true
-  step: 2
 output:
-  snapshots: 20
+  snapshots: 10
