@@ -34,7 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .jacobian import determinant_map, image_gradient
-from .render import mesh_triangles
+from .render import mesh_triangles, triangle_batches
 
 #: Spatial area of one mesh triangle (half a pixel cell).
 TRIANGLE_AREA = 0.5
@@ -198,14 +198,7 @@ def _splat(
     twice_area = np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0])
     span_u = np.ptp(us, axis=1)
     # batches of whole triangles of about _CHUNK candidates (area plus two per row)
-    cost = np.cumsum(twice_area[keep] / 2 + 2 * rows[keep] + 1)
-    stops = np.searchsorted(cost, np.arange(_CHUNK, cost[-1] + _CHUNK, _CHUNK)) if cost.size else []
-    start = 0
-    for stop in np.unique(np.append(stops, keep.size)):
-        batch = keep[start : max(stop, start + 1)]
-        start = max(stop, start + 1)
-        if batch.size == 0:
-            continue
+    for batch in triangle_batches(keep, twice_area[keep] / 2 + 2 * rows[keep] + 1, _CHUNK):
         # one entry per (triangle, bin row): the columns between the edge crossings
         tri = np.repeat(batch, rows[batch])
         row = r0[tri] + _spans(rows[batch])

@@ -83,13 +83,23 @@ class Evaluation:
     free: np.ndarray | None  # bool (H, W): nodes exempt from own motion (plateaus), or None
 
 
+def objective_gradient(
+    image: np.ndarray, config: OptimizeConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(I_x, I_y, G_x, G_y)``: the raw gradient and the one the objective uses.
+
+    ``G`` is the raw gradient for the thesis's determinant, the edge-normalised
+    one for the normalised determinant and the NGF cost.
+    """
+    raw_x, raw_y = image_gradient(image)
+    if config.objective == "determinant":
+        return raw_x, raw_y, raw_x, raw_y
+    return (raw_x, raw_y, *edge_normalize(raw_x, raw_y, config.edge_eps))
+
+
 def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> ReferenceFields:
     """Precompute the reference fields the objective samples at sub-pixel positions."""
-    ref_x, ref_y = image_gradient(reference)
-    if config.objective == "determinant":
-        g_x, g_y = ref_x, ref_y
-    else:
-        g_x, g_y = edge_normalize(ref_x, ref_y, config.edge_eps)
+    ref_x, ref_y, g_x, g_y = objective_gradient(reference, config)
     gxy, gxx = np.gradient(g_x)
     gyy, gyx = np.gradient(g_y)
     channels = [g_x, g_y, gxx, gxy, gyx, gyy]
@@ -105,11 +115,7 @@ def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> Reference
 
 def node_features(matching: np.ndarray, config: OptimizeConfig) -> NodeFeatures:
     """Read every node's matching gradient (and intensity) at its original pixel."""
-    mat_x, mat_y = image_gradient(matching)
-    if config.objective == "determinant":
-        m_x, m_y = mat_x, mat_y
-    else:
-        m_x, m_y = edge_normalize(mat_x, mat_y, config.edge_eps)
+    mat_x, mat_y, m_x, m_y = objective_gradient(matching, config)
     return NodeFeatures(
         m_x=m_x.astype(np.float32),
         m_y=m_y.astype(np.float32),

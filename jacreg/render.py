@@ -31,6 +31,26 @@ def mesh_triangles(shape: tuple[int, int]) -> np.ndarray:
     return np.concatenate([upper, lower], axis=0)
 
 
+def triangle_batches(keep: np.ndarray, costs: np.ndarray, chunk: int):
+    """Split the triangle ids ``keep`` into consecutive batches of about ``chunk`` work.
+
+    ``costs[i]`` is the work (candidate pixels) of triangle ``keep[i]``; every
+    batch holds whole triangles, at least one, so the vectorised temporaries of
+    a batch stay near ``chunk`` elements.
+    """
+    if keep.size == 0:
+        return
+    total = np.cumsum(costs)
+    stops = np.searchsorted(total, np.arange(chunk, total[-1] + chunk, chunk))
+    start = 0
+    for stop in np.unique(np.append(stops, keep.size)):
+        stop = max(int(stop), start + 1)
+        if start >= keep.size:
+            return
+        yield keep[start:stop]
+        start = stop
+
+
 def rasterize(
     positions: np.ndarray, attributes: np.ndarray, out_shape: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -69,15 +89,7 @@ def rasterize(
     keep = np.flatnonzero((counts > 0) & (denom != 0))
     values = np.zeros((h_out * w_out, attr.shape[1]))
     covered = np.zeros(h_out * w_out, dtype=bool)
-    # batches of whole triangles, so that no batch holds more than _CHUNK candidates
-    bounds = np.searchsorted(np.cumsum(counts[keep]), np.arange(_CHUNK, counts[keep].sum() + _CHUNK,
-                                                                _CHUNK))
-    start = 0
-    for stop in np.unique(np.append(bounds, keep.size)):
-        batch = keep[start : max(stop, start + 1)]
-        start = max(stop, start + 1)
-        if batch.size == 0:
-            continue
+    for batch in triangle_batches(keep, counts[keep], _CHUNK):
         n = counts[batch]
         tri = np.repeat(batch, n)
         local = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
