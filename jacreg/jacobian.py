@@ -98,19 +98,28 @@ def objective_gradient(
 
 
 def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> ReferenceFields:
-    """Precompute the reference fields the objective samples at sub-pixel positions."""
+    """Precompute the reference fields the objective samples at sub-pixel positions.
+
+    The float32 stack is filled one channel at a time, so no float64 copy of
+    the whole stack is ever held.
+    """
     ref_x, ref_y, g_x, g_y = objective_gradient(reference, config)
-    gxy, gxx = np.gradient(g_x)
-    gyy, gyx = np.gradient(g_y)
-    channels = [g_x, g_y, gxx, gxy, gyx, gyy]
     extra: list[str] = []
     if config.intensity_weight > 0:
-        channels += [reference, ref_x, ref_y]
         extra += ["R", "R_x", "R_y"]
     if config.plateau_threshold > 0:
-        channels.append(np.hypot(ref_x, ref_y))
         extra.append("|grad R|")
-    return ReferenceFields(np.stack(channels, axis=-1).astype(np.float32), tuple(extra))
+    stack = np.empty((*reference.shape, 6 + len(extra)), dtype=np.float32)
+    stack[..., 0], stack[..., 1] = g_x, g_y
+    stack[..., 3], stack[..., 2] = np.gradient(g_x)  # d/dy, d/dx
+    stack[..., 5], stack[..., 4] = np.gradient(g_y)
+    channel = 6
+    if config.intensity_weight > 0:
+        stack[..., 6], stack[..., 7], stack[..., 8] = reference, ref_x, ref_y
+        channel = 9
+    if config.plateau_threshold > 0:
+        stack[..., channel] = np.hypot(ref_x, ref_y)
+    return ReferenceFields(stack, tuple(extra))
 
 
 def node_features(matching: np.ndarray, config: OptimizeConfig) -> NodeFeatures:

@@ -92,6 +92,8 @@ def diffuse_pair(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Perona–Malik step of the preprocessing, applied as ``apply_to`` says."""
     pm = config.perona_malik
+    if pm.iterations == 0:
+        return reference, matching
     kwargs = dict(
         iterations=pm.iterations,
         conductance=pm.conductance,

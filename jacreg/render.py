@@ -51,43 +51,71 @@ def triangle_batches(keep: np.ndarray, costs: np.ndarray, chunk: int):
         start = stop
 
 
+def triangle_vertices(ids: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Vertex ids ``(N, 3)`` of triangle ids, in the order of :func:`mesh_triangles`."""
+    h, w = shape
+    cells = (h - 1) * (w - 1)
+    lower = ids >= cells
+    row, col = np.divmod(ids - cells * lower, w - 1)
+    a = row * w + col
+    return np.stack([a, np.where(lower, a + w + 1, a + 1), np.where(lower, a + w, a + w + 1)],
+                    axis=-1)
+
+
+def _corner_bounds(v: np.ndarray, low: bool) -> np.ndarray:
+    """Per-triangle min (or max) of one coordinate plane ``(H, W)``, triangles flattened."""
+    pick = np.minimum if low else np.maximum
+    a, b, c, e = v[:-1, :-1], v[:-1, 1:], v[1:, 1:], v[1:, :-1]
+    return np.concatenate([pick(pick(a, b), c).ravel(), pick(pick(a, c), e).ravel()])
+
+
 def rasterize(
-    positions: np.ndarray, attributes: np.ndarray, out_shape: tuple[int, int]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Rasterise the deformed mesh, interpolating vertex attributes barycentrically.
+    positions: np.ndarray, values: np.ndarray, out_shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rasterise the deformed mesh, interpolating vertex data barycentrically.
 
     Parameters
     ----------
     positions : ndarray, shape (H, W, 2)
         Node positions (x, y) in the output frame.
-    attributes : ndarray, shape (H, W, C)
-        Values carried by the nodes.
+    values : ndarray, shape (H, W)
+        A value carried by each node (the matching intensity).
     out_shape : (int, int)
         Output raster shape (rows, columns).
 
     Returns
     -------
-    values : ndarray, shape (out_shape + (C,))
-        Interpolated attributes (0 where uncovered). Where folded triangles
-        overlap, the triangle listed last wins.
+    interpolated : ndarray, shape out_shape
+        ``values`` interpolated at every covered pixel (0 elsewhere).
+    source : ndarray, shape out_shape + (2,)
+        The original pixel (x, y) each covered pixel comes from (0 elsewhere).
     covered : ndarray of bool, shape out_shape
+        Where folded triangles overlap, the triangle listed last wins.
+
+    Notes
+    -----
+    Memory stays near 100 bytes per node: triangle bounds are computed from the
+    coordinate planes, vertex ids and coordinates only per batch.
     """
     h_out, w_out = out_shape
-    pts = positions.reshape(-1, 2).astype(np.float64)
-    attr = attributes.reshape(-1, attributes.shape[-1]).astype(np.float64)
-    tris = mesh_triangles(positions.shape[:2])
-    xs, ys = pts[tris, 0], pts[tris, 1]  # (T, 3)
-    x0 = np.clip(np.ceil(xs.min(axis=1) - _INSIDE_EPS), 0, w_out).astype(np.int64)
-    x1 = np.clip(np.floor(xs.max(axis=1) + _INSIDE_EPS), -1, w_out - 1).astype(np.int64)
-    y0 = np.clip(np.ceil(ys.min(axis=1) - _INSIDE_EPS), 0, h_out).astype(np.int64)
-    y1 = np.clip(np.floor(ys.max(axis=1) + _INSIDE_EPS), -1, h_out - 1).astype(np.int64)
+    shape = positions.shape[:2]
+    xs_plane = np.ascontiguousarray(positions[..., 0], dtype=np.float64)
+    ys_plane = np.ascontiguousarray(positions[..., 1], dtype=np.float64)
+    x0 = np.clip(np.ceil(_corner_bounds(xs_plane, True) - _INSIDE_EPS), 0, w_out).astype(np.int32)
+    x1 = np.clip(np.floor(_corner_bounds(xs_plane, False) + _INSIDE_EPS), -1, w_out - 1
+                 ).astype(np.int32)
     widths = np.maximum(x1 - x0 + 1, 0)
-    counts = widths * np.maximum(y1 - y0 + 1, 0)
-    denom = (ys[:, 1] - ys[:, 2]) * (xs[:, 0] - xs[:, 2]) + (xs[:, 2] - xs[:, 1]) * (
-        ys[:, 0] - ys[:, 2]
-    )
-    keep = np.flatnonzero((counts > 0) & (denom != 0))
-    values = np.zeros((h_out * w_out, attr.shape[1]))
+    del x1
+    y0 = np.clip(np.ceil(_corner_bounds(ys_plane, True) - _INSIDE_EPS), 0, h_out).astype(np.int32)
+    y1 = np.clip(np.floor(_corner_bounds(ys_plane, False) + _INSIDE_EPS), -1, h_out - 1
+                 ).astype(np.int32)
+    counts = widths.astype(np.int64) * np.maximum(y1 - y0 + 1, 0)
+    del y1
+    keep = np.flatnonzero(counts > 0)
+    xs_flat, ys_flat = xs_plane.ravel(), ys_plane.ravel()
+    flat_values = np.asarray(values, dtype=np.float64).ravel()
+    interpolated = np.zeros(h_out * w_out)
+    source = np.zeros((h_out * w_out, 2))
     covered = np.zeros(h_out * w_out, dtype=bool)
     for batch in triangle_batches(keep, counts[keep], _CHUNK):
         n = counts[batch]
@@ -95,20 +123,27 @@ def rasterize(
         local = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
         px = x0[tri] + local % widths[tri]
         py = y0[tri] + local // widths[tri]
-        tx, ty = xs[tri], ys[tri]
-        l0 = ((ty[:, 1] - ty[:, 2]) * (px - tx[:, 2]) + (tx[:, 2] - tx[:, 1]) * (py - ty[:, 2]))
-        l1 = ((ty[:, 2] - ty[:, 0]) * (px - tx[:, 2]) + (tx[:, 0] - tx[:, 2]) * (py - ty[:, 2]))
-        l0 = l0 / denom[tri]
-        l1 = l1 / denom[tri]
+        vid = triangle_vertices(tri, shape)
+        tx, ty = xs_flat[vid], ys_flat[vid]
+        denom = (ty[:, 1] - ty[:, 2]) * (tx[:, 0] - tx[:, 2]) + (tx[:, 2] - tx[:, 1]) * (
+            ty[:, 0] - ty[:, 2])
+        with np.errstate(divide="ignore", invalid="ignore"):  # degenerate: no pixel hit
+            l0 = ((ty[:, 1] - ty[:, 2]) * (px - tx[:, 2]) + (tx[:, 2] - tx[:, 1]) * (py - ty[:, 2]))
+            l1 = ((ty[:, 2] - ty[:, 0]) * (px - tx[:, 2]) + (tx[:, 0] - tx[:, 2]) * (py - ty[:, 2]))
+            l0 = l0 / denom
+            l1 = l1 / denom
         l2 = 1.0 - l0 - l1
-        hit = (l0 >= -_INSIDE_EPS) & (l1 >= -_INSIDE_EPS) & (l2 >= -_INSIDE_EPS)
-        vid = tris[tri[hit]]
+        hit = (l0 >= -_INSIDE_EPS) & (l1 >= -_INSIDE_EPS) & (l2 >= -_INSIDE_EPS) & (denom != 0)
+        vid = vid[hit]
         weights = np.stack([l0[hit], l1[hit], l2[hit]], axis=-1)
-        mixed = np.einsum("nk,nkc->nc", weights, attr[vid])
         flat = py[hit] * w_out + px[hit]
-        values[flat] = mixed
+        interpolated[flat] = (weights * flat_values[vid]).sum(axis=1)
+        row, col = np.divmod(vid, shape[1])
+        source[flat, 0] = (weights * col).sum(axis=1)
+        source[flat, 1] = (weights * row).sum(axis=1)
         covered[flat] = True
-    return values.reshape(h_out, w_out, -1), covered.reshape(h_out, w_out)
+    return (interpolated.reshape(h_out, w_out), source.reshape(h_out, w_out, 2),
+            covered.reshape(h_out, w_out))
 
 
 @dataclass
@@ -130,14 +165,16 @@ def render(matching: np.ndarray, positions: np.ndarray) -> Rendering:
     nearest covered pixel, so the field can be applied to whole images.
     """
     shape = matching.shape
-    grid_y, grid_x = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
-    attributes = np.stack([matching, grid_x, grid_y], axis=-1)
-    values, covered = rasterize(positions, attributes, shape)
-    warped = np.where(covered, values[..., 0], FILL_VALUE)
-    field = np.stack([values[..., 1] - grid_x, values[..., 2] - grid_y], axis=-1)
+    interpolated, source, covered = rasterize(positions, matching, shape)
+    warped = np.where(covered, interpolated, FILL_VALUE)
+    grid_y, grid_x = np.mgrid[0 : shape[0], 0 : shape[1]]
+    field = np.empty(source.shape, dtype=np.float32)
+    field[..., 0] = source[..., 0] - grid_x
+    field[..., 1] = source[..., 1] - grid_y
     if not covered.all() and covered.any():
-        _, (iy, ix) = ndimage.distance_transform_edt(~covered, return_indices=True)
+        iy, ix = ndimage.distance_transform_edt(~covered, return_distances=False,
+                                                return_indices=True)
         field = field[iy, ix]
     elif not covered.any():
         field = np.zeros_like(field)
-    return Rendering(warped=warped, field=field.astype(np.float32), covered=covered)
+    return Rendering(warped=warped, field=field, covered=covered)

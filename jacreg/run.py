@@ -14,7 +14,7 @@ from . import __version__
 from .config import RunConfig, dump_yaml, load_config
 from .errors import ConfigError
 from .io import check_pair, read_field, read_image, staged_folder, write_json, write_png
-from .nullset import crossing_points, sign_classes
+from .nullset import crossing_points, label_regions, sign_classes
 from .plots import (
     checkerboard,
     difference_image,
@@ -61,7 +61,7 @@ def write_history(path: Path, history: list[dict]) -> None:
 
 def write_nodes(path: Path, result: RegistrationResult) -> None:
     """``nodes.npz``: positions, the dense field, and the decomposition per cycle end."""
-    labels = result.cycle_regions
+    labels = [label_regions(classes)[0] for classes in result.cycle_classes]
     crossings = result.cycle_crossings
     owners = [np.full(len(points), index, dtype=np.int32) for index, points in enumerate(crossings)]
     np.savez_compressed(
@@ -96,8 +96,8 @@ def write_pictures(folder: Path, result: RegistrationResult) -> None:
             ("first iteration", first.positions, first.classes, crossing_points(first)),
             ("last iteration", result.final, final_classes, result.cycle_crossings[-1]),
         ])
-        labels = result.cycle_regions[-1]
-        plot_regions(folder / "regions.png", labels, int(labels.max()))
+        labels, count = label_regions(result.cycle_classes[-1])
+        plot_regions(folder / "regions.png", labels, count)
         try:
             from .csp import plot_csp
         except ImportError:  # the continuous scatterplot is optional

@@ -25,7 +25,7 @@ from .metrics import (
     mutual_information,
     ncc,
 )
-from .nullset import Decomposition, crossing_points, label_regions
+from .nullset import Decomposition, crossing_points
 from .optimize import CycleResult, IterationRecord, fold_fraction, identity_positions, run_cycle
 from .preprocess import blur_pair, diffuse_pair
 from .render import Rendering, render
@@ -52,7 +52,7 @@ class CycleEnd:
     records: list[IterationRecord]
     stop_reason: str
     optimize_time_s: float
-    region_labels: np.ndarray  # (H, W) int32, same-sign regions at the cycle's end
+    classes: np.ndarray  # (H, W) int8 sign classes at the cycle's end (regions: label_regions)
     crossings: np.ndarray  # (N, 2) boundary nodes at the cycle's end
     snapshots: list[tuple[int, np.ndarray]]
 
@@ -108,7 +108,7 @@ class RegistrationResult:
     det_final: np.ndarray
     decomposition_first: Decomposition | None = None
     decomposition_last: Decomposition | None = None
-    cycle_regions: list[np.ndarray] = field(default_factory=list)
+    cycle_classes: list[np.ndarray] = field(default_factory=list)
     cycle_crossings: list[np.ndarray] = field(default_factory=list)
     snapshots: list[tuple[int, np.ndarray]] = field(default_factory=list)
     metrics: dict[str, Any] = field(default_factory=dict)
@@ -189,9 +189,8 @@ def run_schedule(
             )
             if first is None:
                 first = (cycle.det_initial, cycle.decomposition_initial)
-            labels, _ = label_regions(cycle.decomposition_final.classes)
             ends.append(CycleEnd(blur, cycle.positions, cycle.records, cycle.stop_reason,
-                                 cycle.optimize_time_s, labels,
+                                 cycle.optimize_time_s, cycle.decomposition_final.classes,
                                  crossing_points(cycle.decomposition_final), cycle.snapshots))
             positions = cycle.positions
             if bar is not None:
@@ -287,7 +286,7 @@ def register(
         det_final=outcome.det_final,
         decomposition_first=outcome.decomposition_first,
         decomposition_last=outcome.decomposition_last,
-        cycle_regions=[c.region_labels for c in cycles],
+        cycle_classes=[c.classes for c in cycles],
         cycle_crossings=[c.crossings for c in cycles],
         snapshots=snapshots,
     )
