@@ -44,7 +44,7 @@ class PeronaMalikConfig(_Section):
 
 
 class BlurConfig(_Section):
-    count: int = Field(32, ge=0, le=10_000, description="Passes of a 3x3 Gaussian (blur count B).")
+    count: int = Field(64, ge=0, le=10_000, description="Passes of a 3x3 Gaussian (blur count B).")
     apply_to: ApplyTo = Field("both", description="Which images are blurred.")
 
 
@@ -56,7 +56,7 @@ class PreprocessConfig(_Section):
 class MultiscaleConfig(_Section):
     enabled: bool = Field(True, description="Coarse-to-fine cycles over decreasing blur counts.")
     step: int | None = Field(
-        None, ge=1, description="Blur decrement per cycle (None: max(1, B // 8))."
+        4, ge=1, description="Blur decrement per cycle (None: max(1, B // 8))."
     )
     schedule: Literal["linear", "halving"] | list[int] = Field(
         "linear", description="'linear' (B, B-s, ..., 0), 'halving', or an explicit list."
@@ -64,15 +64,16 @@ class MultiscaleConfig(_Section):
 
 
 class RegularizationConfig(_Section):
-    weight: float = Field(1.0, ge=0, description="lambda: weight of the neighbour term (0 = off).")
+    weight: float = Field(2.0, ge=0, description="lambda: weight of the neighbour term (0 = off).")
     kind: Literal["neighbour-average", "gaussian", "spring"] = Field(
-        "gaussian",
-        description="Thesis 8-neighbour weighted average, Gaussian smoothing, or springs.",
+        "neighbour-average",
+        description="Neighbour term: the thesis's weighted 8-neighbour average, none "
+        "('gaussian': the sigmas alone), or springs. The sigmas apply with every kind.",
     )
     distance: bool = Field(True, description="Use the distance weight 1/|p_n - p_k|.")
     information: bool = Field(True, description="Use the information weight |gM_n|/|d_n|.")
     fluid_sigma: float = Field(0.0, ge=0, description="Gaussian sigma (px) on the step field.")
-    elastic_sigma: float = Field(1.5, ge=0, description="Gaussian sigma (px) on the displacement.")
+    elastic_sigma: float = Field(2.5, ge=0, description="Gaussian sigma (px) on the displacement.")
     scale_with_blur: bool = Field(
         True,
         description="Widen both sigmas by the blur of each cycle: sqrt(sigma^2 + B/2).",
@@ -95,10 +96,10 @@ class OptimizeConfig(_Section):
         description="Cost per node: det, det of edge-normalised gradients, or NGF 1 - cos^2.",
     )
     edge_eps: float = Field(
-        0.03, gt=0, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
+        0.1, gt=0, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
     )
     intensity_weight: float = Field(
-        100.0, ge=0, description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
+        1000.0, ge=0, description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
     )
     plateau_threshold: float = Field(
         0.0, ge=0, description="Gradient norm below which a position neither attracts nor holds."

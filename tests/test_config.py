@@ -75,7 +75,12 @@ def test_resolved_config_round_trips(write_config, tmp_path):
     ],
 )
 def test_blur_schedule(settings, expected):
-    assert blur_schedule(resolve(settings)) == expected
+    # on the thesis's blur count 32, whose step defaults to max(1, 32 // 8) = 4
+    assert blur_schedule(resolve({"preset": "thesis", **settings})) == expected
+
+
+def test_default_schedule():
+    assert blur_schedule(resolve({})) == list(range(64, 0, -4)) + [0]
 
 
 def test_malformed_yaml_is_one_line(tmp_path):
