@@ -265,6 +265,27 @@ def set_path(raw: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
     return out
 
 
+def expand_dotted(raw: dict[str, Any]) -> dict[str, Any]:
+    """Nest dotted keys: ``{"stop.patience": 5}`` becomes ``{"stop": {"patience": 5}}``.
+
+    So a config file may use the dotted paths of ``--set`` as keys too.
+    """
+    out: dict[str, Any] = {}
+    for key, value in raw.items():
+        if isinstance(value, dict):
+            value = expand_dotted(value)
+        if isinstance(key, str) and "." in key:
+            head, _, rest = key.partition(".")
+            value = {rest: value}
+            value = expand_dotted(value)
+            key = head
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
 def _format_validation_error(exc: ValidationError) -> str:
     err = exc.errors()[0]
     path = ".".join(str(p) for p in err["loc"])
@@ -301,6 +322,7 @@ def resolve(
         items = overrides.items()
     else:
         items = map(parse_override, overrides or [])
+    raw = expand_dotted(raw)
     for key, value in items:
         raw = set_path(raw, key, value)
     check_keys(raw)

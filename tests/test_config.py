@@ -91,3 +91,11 @@ def test_malformed_yaml_is_one_line(tmp_path):
     path.write_text("- a\n- b\n", encoding="utf-8")
     with pytest.raises(ConfigError, match="top level must be a mapping"):
         load_config(path)
+
+
+def test_dotted_keys_in_a_file_are_nested():
+    config = resolve({"stop.patience": 3, "optimize": {"regularization.weight": 0.5}})
+    assert config.stop.patience == 3
+    assert config.optimize.regularization.weight == 0.5
+    with pytest.raises(ConfigError, match="did you mean 'stop.patience'"):
+        resolve({"stop.patiense": 3})
