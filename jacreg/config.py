@@ -10,7 +10,7 @@ from __future__ import annotations
 import copy
 import difflib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -58,7 +58,9 @@ class MultiscaleConfig(_Section):
     step: int | None = Field(
         4, ge=1, description="Blur decrement per cycle (None: max(1, B // 8))."
     )
-    schedule: Literal["linear", "halving"] | list[int] = Field(
+    schedule: Literal["linear", "halving"] | Annotated[
+        list[Annotated[int, Field(ge=0)]], Field(min_length=1)
+    ] = Field(
         "linear", description="'linear' (B, B-s, ..., 0), 'halving', or an explicit list."
     )
 
@@ -287,11 +289,21 @@ def expand_dotted(raw: dict[str, Any]) -> dict[str, Any]:
 
 
 def _format_validation_error(exc: ValidationError) -> str:
-    err = exc.errors()[0]
-    path = ".".join(str(p) for p in err["loc"])
+    """One line for the most specific error: the dotted key, pydantic's message, the value.
+
+    For a union (``schedule``: a name or a list), pydantic reports every branch;
+    the deepest location names the actual problem, and branch tags are dropped.
+    """
+    err = max(exc.errors(), key=lambda e: len(e["loc"]))
+    parts = []
+    for part in err["loc"]:
+        if isinstance(part, int):
+            parts[-1:] = [f"{parts[-1]}[{part}]"] if parts else [f"[{part}]"]
+        elif "[" not in str(part):
+            parts.append(str(part))
     value = err.get("input")
     shown = "" if isinstance(value, dict) else f" (got {value!r})"
-    return f"config key '{path}': {err['msg']}{shown}"
+    return f"config key '{'.'.join(parts)}': {err['msg']}{shown}"
 
 
 def resolve(

@@ -31,6 +31,7 @@ def test_thesis_preset_layers_under_the_file():
         ({"stop": {"patience": "many"}}, "config key 'stop.patience'"),
         ({"preprocess": 3}, "'preprocess' must be a mapping"),
         ({"preset": "thesys"}, "did you mean 'thesis'?"),
+        ({"multiscale": {"schedule": [4, -1]}}, "config key 'multiscale.schedule[1]'"),
     ],
 )
 def test_bad_configs_name_the_key(raw, message):
