@@ -156,37 +156,60 @@ def evaluate(
     The descent direction is ``-∇_p c / |∇_p c|`` (zero where the gradient is ~0),
     so that the RK4 step length ``h`` is a length in pixels (METHOD section 3).
     """
+    # the sampled channels are fresh arrays: they double as scratch buffers below
     sampled = cv2.split(sample(fields.stack, positions))
     g_x, g_y, gxx, gxy, gyx, gyy = sampled[:6]
     extra = dict(zip(fields.extra, sampled[6:], strict=True))
     m_x, m_y = nodes.m_x, nodes.m_y
-    det = g_x * m_y - g_y * m_x
+    det = g_x * m_y
+    det -= g_y * m_x
     if config.objective in DETERMINANT_OBJECTIVES:
+        # grad_x = sign (gxx m_y - gyx m_x), grad_y = sign (gxy m_y - gyy m_x)
         sign = np.sign(det)
         cost = np.abs(det)
-        grad_x = sign * (gxx * m_y - gyx * m_x)
-        grad_y = sign * (gxy * m_y - gyy * m_x)
-    else:  # ngf: 1 - (G . m)^2, G and m edge-normalised
-        dot = g_x * m_x + g_y * m_y
-        cost = 1.0 - dot * dot
-        grad_x = -2.0 * dot * (gxx * m_x + gyx * m_y)
-        grad_y = -2.0 * dot * (gxy * m_x + gyy * m_y)
+        grad_x, grad_y = gxx, gxy
+        grad_x *= m_y
+        grad_x -= np.multiply(gyx, m_x, out=gyx)
+        grad_x *= sign
+        grad_y *= m_y
+        grad_y -= np.multiply(gyy, m_x, out=gyy)
+        grad_y *= sign
+    else:  # ngf: cost 1 - (G . m)^2, gradient -2 (G . m) J_G^T m, G and m edge-normalised
+        dot = np.multiply(g_x, m_x, out=g_x)
+        dot += np.multiply(g_y, m_y, out=g_y)
+        cost = np.multiply(dot, dot, out=g_y)
+        np.subtract(np.float32(1.0), cost, out=cost)
+        dot *= np.float32(-2.0)
+        grad_x, grad_y = gxx, gxy
+        grad_x *= m_x
+        grad_x += np.multiply(gyx, m_y, out=gyx)
+        grad_x *= dot
+        grad_y *= m_x
+        grad_y += np.multiply(gyy, m_y, out=gyy)
+        grad_y *= dot
     free = None
     if config.intensity_weight > 0:
         weight = np.float32(config.intensity_weight)
-        residual = extra["R"] - nodes.value
-        cost = cost + weight * residual * residual
-        grad_x = grad_x + 2 * weight * residual * extra["R_x"]
-        grad_y = grad_y + 2 * weight * residual * extra["R_y"]
+        residual = extra["R"]
+        residual -= nodes.value
+        cost += weight * residual * residual
+        residual *= 2 * weight
+        grad_x += np.multiply(extra["R_x"], residual, out=extra["R_x"])
+        grad_y += np.multiply(extra["R_y"], residual, out=extra["R_y"])
     if config.plateau_threshold > 0:
         free = (extra["|grad R|"] < config.plateau_threshold) | (
             nodes.grad_norm < config.plateau_threshold
         )
-    norm = np.sqrt(grad_x * grad_x + grad_y * grad_y)
+    norm = grad_x * grad_x
+    norm += grad_y * grad_y
+    np.sqrt(norm, out=norm)
     tiny = np.float32(1e-12)
-    scale = np.float32(-1.0) / np.maximum(norm, tiny)
-    scale[norm <= tiny] = 0
-    direction = cv2.merge([grad_x * scale, grad_y * scale])
+    flat = norm <= tiny
+    scale = np.divide(np.float32(-1.0), np.maximum(norm, tiny, out=norm), out=norm)
+    scale[flat] = 0
+    grad_x *= scale
+    grad_y *= scale
+    direction = cv2.merge([grad_x, grad_y])
     if free is not None:
         direction[free] = 0.0
     return Evaluation(det=det, cost=cost, direction=direction, free=free)
