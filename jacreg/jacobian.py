@@ -18,6 +18,7 @@ sub-pixel weights to 1/32 px.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numpy as np
@@ -51,16 +52,22 @@ def determinant_map(
 
 @dataclass(frozen=True)
 class ReferenceFields:
-    """Reference-side fields of one cycle, stacked for a single ``cv2.remap``.
+    """Reference-side fields of one cycle, in two four-channel stacks for ``cv2.remap``.
 
-    ``stack`` holds ``(G_x, G_y, dG_x/dx, dG_x/dy, dG_y/dx, dG_y/dy)`` where ``G``
-    is the objective's reference gradient (raw or edge-normalised), followed by
-    the channels only some settings need, named in ``extra`` (``R``, ``R_x``,
-    ``R_y`` for the intensity term, ``|grad R|`` for plateau handling).
+    OpenCV interpolates four interleaved float32 channels in one vectorised pass
+    (faster than one channel, and far faster than nine), so the eight fields
+    the objectives need are grouped by four:
+
+    - ``values``: ``(G_x, G_y, R, s)``: the objective's reference gradient ``G``
+      (raw or edge-normalised), the intensity, and the scale ``s`` with
+      ``grad R = s G`` (1 for the raw gradient, ``sqrt(|grad R|^2 + eps^2)`` for
+      the edge-normalised one), so the raw gradient needs no channels of its own;
+    - ``jacobian``: ``(dG_x/dx, dG_y/dx, dG_x/dy, dG_y/dy)``, i.e. the complex
+      derivatives ``dG/dx`` and ``dG/dy`` of ``G = G_x + i G_y``.
     """
 
-    stack: np.ndarray  # (H, W, 6 + len(extra)) float32
-    extra: tuple[str, ...]
+    values: np.ndarray  # (H, W, 4) float32
+    jacobian: np.ndarray  # (H, W, 4) float32
 
 
 @dataclass(frozen=True)
@@ -72,13 +79,20 @@ class NodeFeatures:
     value: np.ndarray  # preprocessed matching intensity M(x_k)
     grad_norm: np.ndarray  # |∇M(x_k)| of the raw gradient (information weight)
 
+    @cached_property
+    def m_conj(self) -> np.ndarray:
+        """``m_x - i m_y`` as complex64: ``G conj(m) = (G . m) - i d`` in one multiplication."""
+        m_conj = np.empty(self.m_x.shape, dtype=np.complex64)
+        m_conj.real, m_conj.imag = self.m_x, -self.m_y
+        return m_conj
+
 
 @dataclass
 class Evaluation:
     """The objective at the nodes' current positions."""
 
-    det: np.ndarray  # signed determinant d_k(p_k) (of the objective's gradients)
-    cost: np.ndarray  # per-node cost (|d| for the determinant objectives)
+    det: np.ndarray | None  # signed determinant d_k(p_k) (None for a direction-only call)
+    cost: np.ndarray | None  # per-node cost (|d| for the determinant objectives)
     direction: np.ndarray  # (H, W, 2) unit descent direction, 0 where undefined
     free: np.ndarray | None  # bool (H, W): nodes exempt from own motion (plateaus), or None
 
@@ -100,26 +114,20 @@ def objective_gradient(
 def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> ReferenceFields:
     """Precompute the reference fields the objective samples at sub-pixel positions.
 
-    The float32 stack is filled one channel at a time, so no float64 copy of
-    the whole stack is ever held.
+    The float32 stacks are filled one channel at a time, so no float64 copy of
+    a whole stack is ever held.
     """
     ref_x, ref_y, g_x, g_y = objective_gradient(reference, config)
-    extra: list[str] = []
-    if config.intensity_weight > 0:
-        extra += ["R", "R_x", "R_y"]
-    if config.plateau_threshold > 0:
-        extra.append("|grad R|")
-    stack = np.empty((*reference.shape, 6 + len(extra)), dtype=np.float32)
-    stack[..., 0], stack[..., 1] = g_x, g_y
-    stack[..., 3], stack[..., 2] = np.gradient(g_x)  # d/dy, d/dx
-    stack[..., 5], stack[..., 4] = np.gradient(g_y)
-    channel = 6
-    if config.intensity_weight > 0:
-        stack[..., 6], stack[..., 7], stack[..., 8] = reference, ref_x, ref_y
-        channel = 9
-    if config.plateau_threshold > 0:
-        stack[..., channel] = np.hypot(ref_x, ref_y)
-    return ReferenceFields(stack, tuple(extra))
+    values = np.empty((*reference.shape, 4), dtype=np.float32)
+    values[..., 0], values[..., 1], values[..., 2] = g_x, g_y, reference
+    if config.objective == "determinant":
+        values[..., 3] = 1.0
+    else:
+        values[..., 3] = np.sqrt(ref_x * ref_x + ref_y * ref_y + config.edge_eps ** 2)
+    jacobian = np.empty_like(values)
+    jacobian[..., 2], jacobian[..., 0] = np.gradient(g_x)  # d/dy, d/dx
+    jacobian[..., 3], jacobian[..., 1] = np.gradient(g_y)
+    return ReferenceFields(values, jacobian)
 
 
 def node_features(matching: np.ndarray, config: OptimizeConfig) -> NodeFeatures:
@@ -145,71 +153,79 @@ def sample(fields: np.ndarray, positions: np.ndarray) -> np.ndarray:
     )
 
 
+def as_complex(vectors: np.ndarray) -> np.ndarray:
+    """View an ``(H, W, 2)`` float32 array of (x, y) as ``(H, W)`` complex64 ``x + iy`` (no copy)."""
+    return vectors.view(np.complex64)[..., 0]
+
+
+def as_vectors(values: np.ndarray) -> np.ndarray:
+    """View an ``(H, W)`` complex64 array as ``(H, W, 2)`` float32 (x, y) (no copy)."""
+    return values[..., None].view(np.float32)
+
+
 def evaluate(
     fields: ReferenceFields,
     nodes: NodeFeatures,
     positions: np.ndarray,
     config: OptimizeConfig,
+    *,
+    direction_only: bool = False,
 ) -> Evaluation:
     """Cost, signed determinant and unit descent direction of every node at ``positions``.
 
     The descent direction is ``-∇_p c / |∇_p c|`` (zero where the gradient is ~0),
     so that the RK4 step length ``h`` is a length in pixels (METHOD section 3).
+    ``direction_only`` skips the cost and determinant where the caller needs
+    only the direction (the inner Runge–Kutta stages).
+
+    Every pass over the nodes costs memory bandwidth, which is what bounds this
+    function, so 2-vectors are handled as complex numbers ``x + iy``: numpy
+    then runs each vector operation as one pass over contiguous (H, W) arrays
+    rather than many short loops over a trailing axis of length 2.
     """
-    # the sampled channels are fresh arrays: they double as scratch buffers below
-    sampled = cv2.split(sample(fields.stack, positions))
-    g_x, g_y, gxx, gxy, gyx, gyy = sampled[:6]
-    extra = dict(zip(fields.extra, sampled[6:], strict=True))
-    m_x, m_y = nodes.m_x, nodes.m_y
-    det = g_x * m_y
-    det -= g_y * m_x
-    if config.objective in DETERMINANT_OBJECTIVES:
-        # grad_x = sign (gxx m_y - gyx m_x), grad_y = sign (gxy m_y - gyy m_x)
-        sign = np.sign(det)
-        cost = np.abs(det)
-        grad_x, grad_y = gxx, gxy
-        grad_x *= m_y
-        grad_x -= np.multiply(gyx, m_x, out=gyx)
-        grad_x *= sign
-        grad_y *= m_y
-        grad_y -= np.multiply(gyy, m_x, out=gyy)
-        grad_y *= sign
+    values = sample(fields.values, positions)  # (H, W, 4): G_x, G_y, R, s
+    jac = sample(fields.jacobian, positions).view(np.complex64)  # (H, W, 2): dG/dx, dG/dy
+    gradient = values.view(np.complex64)[..., 0]  # G = G_x + i G_y
+    m_conj = nodes.m_conj
+    # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det, and the same for dG/dx, dG/dy
+    product = gradient * m_conj
+    along_x = jac[..., 0] * m_conj
+    along_y = jac[..., 1] * m_conj
+    grad = np.empty_like(product)
+    determinant = config.objective in DETERMINANT_OBJECTIVES
+    det = cost = None
+    if determinant or not direction_only:
+        det = np.negative(product.imag)
+    if determinant:  # grad |d| = sign(d) grad d, grad d = -(Im along_x, Im along_y)
+        grad.real, grad.imag = along_x.imag, along_y.imag
+        if not direction_only:
+            cost = np.abs(det)
+        grad *= np.negative(np.sign(det))
     else:  # ngf: cost 1 - (G . m)^2, gradient -2 (G . m) J_G^T m, G and m edge-normalised
-        dot = np.multiply(g_x, m_x, out=g_x)
-        dot += np.multiply(g_y, m_y, out=g_y)
-        cost = np.multiply(dot, dot, out=g_y)
-        np.subtract(np.float32(1.0), cost, out=cost)
-        dot *= np.float32(-2.0)
-        grad_x, grad_y = gxx, gxy
-        grad_x *= m_x
-        grad_x += np.multiply(gyx, m_y, out=gyx)
-        grad_x *= dot
-        grad_y *= m_x
-        grad_y += np.multiply(gyy, m_y, out=gyy)
-        grad_y *= dot
+        grad.real, grad.imag = along_x.real, along_y.real
+        dot = product.real
+        if not direction_only:
+            cost = np.subtract(np.float32(1.0), dot * dot)
+        grad *= np.float32(-2.0) * dot
     free = None
-    if config.intensity_weight > 0:
+    scale = values[..., 3]
+    if config.intensity_weight > 0:  # + w (R - M)^2, gradient 2 w (R - M) s G
         weight = np.float32(config.intensity_weight)
-        residual = extra["R"]
-        residual -= nodes.value
-        cost += weight * residual * residual
+        residual = np.subtract(values[..., 2], nodes.value)
+        if not direction_only:
+            cost += weight * residual * residual
         residual *= 2 * weight
-        grad_x += np.multiply(extra["R_x"], residual, out=extra["R_x"])
-        grad_y += np.multiply(extra["R_y"], residual, out=extra["R_y"])
+        residual *= scale
+        grad += gradient * residual
     if config.plateau_threshold > 0:
-        free = (extra["|grad R|"] < config.plateau_threshold) | (
-            nodes.grad_norm < config.plateau_threshold
-        )
-    norm = grad_x * grad_x
-    norm += grad_y * grad_y
-    np.sqrt(norm, out=norm)
+        raw_norm = np.abs(gradient)
+        raw_norm *= scale
+        free = (raw_norm < config.plateau_threshold) | (nodes.grad_norm < config.plateau_threshold)
+    # unit direction -grad / |grad|, zero where |grad| is ~0
+    norm = np.abs(grad)
     tiny = np.float32(1e-12)
-    flat = norm <= tiny
-    scale = np.divide(np.float32(-1.0), np.maximum(norm, tiny, out=norm), out=norm)
-    scale[flat] = 0
-    grad_x *= scale
-    grad_y *= scale
-    direction = cv2.merge([grad_x, grad_y])
+    scale = np.divide(np.float32(-1.0), norm, out=np.zeros_like(norm), where=norm > tiny)
     if free is not None:
-        direction[free] = 0.0
-    return Evaluation(det=det, cost=cost, direction=direction, free=free)
+        scale[free] = 0.0
+    direction = np.multiply(grad, scale, out=grad)
+    return Evaluation(det=det, cost=cost, direction=as_vectors(direction), free=free)

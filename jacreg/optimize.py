@@ -62,15 +62,29 @@ def gradient_step(
     ``config.step`` for all.
     """
     h = np.float32(config.step) if lengths is None else lengths[..., None]
+    half = h / np.float32(2.0)
+
+    def direction_at(direction: np.ndarray, length) -> np.ndarray:
+        probe = direction * length
+        probe += positions
+        return evaluate(fields, nodes, probe, config, direction_only=True).direction
+
     k1 = current.direction
-    k2 = evaluate(fields, nodes, positions + (h / 2) * k1, config).direction
-    k3 = evaluate(fields, nodes, positions + (h / 2) * k2, config).direction
-    k4 = evaluate(fields, nodes, positions + h * k3, config).direction
-    rk4 = (k1 + 2 * k2 + 2 * k3 + k4) / np.float32(6.0)
+    k2 = direction_at(k1, half)
+    k3 = direction_at(k2, half)
+    k4 = direction_at(k3, h)
+    # (k1 + 2 k2 + 2 k3 + k4) / 6, accumulated in place
+    rk4 = np.add(k2, k3, out=k2)
+    rk4 *= np.float32(2.0)
+    rk4 += k1
+    rk4 += k4
     weight = damping_weight(current.cost, config.damping)
     if current.free is not None:
-        weight = np.where(current.free, np.float32(0.0), weight)
-    return weight[..., None] * h * rk4
+        weight[current.free] = 0.0
+    weight *= np.float32(1.0 / 6.0)
+    rk4 *= weight[..., None]
+    rk4 *= h
+    return rk4
 
 
 #: Adaptive steps: shrink a node's h by this when its step reverses, grow it while it does not.
