@@ -62,8 +62,8 @@ class ReferenceFields:
       (raw or edge-normalised), the intensity, and the scale ``s`` with
       ``grad R = s G`` (1 for the raw gradient, ``sqrt(|grad R|^2 + eps^2)`` for
       the edge-normalised one), so the raw gradient needs no channels of its own;
-    - ``jacobian``: ``(dG_x/dx, dG_y/dx, dG_x/dy, dG_y/dy)``, i.e. the complex
-      derivatives ``dG/dx`` and ``dG/dy`` of ``G = G_x + i G_y``.
+    - ``jacobian``: ``(dG_x/dx, dG_x/dy, dG_y/dx, dG_y/dy)``, i.e. the gradients
+      of ``G_x`` and ``G_y`` as complex numbers ``grad G_x``, ``grad G_y``.
     """
 
     values: np.ndarray  # (H, W, 4) float32
@@ -125,8 +125,8 @@ def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> Reference
     else:
         values[..., 3] = np.sqrt(ref_x * ref_x + ref_y * ref_y + config.edge_eps ** 2)
     jacobian = np.empty_like(values)
-    jacobian[..., 2], jacobian[..., 0] = np.gradient(g_x)  # d/dy, d/dx
-    jacobian[..., 3], jacobian[..., 1] = np.gradient(g_y)
+    jacobian[..., 1], jacobian[..., 0] = np.gradient(g_x)  # d/dy, d/dx
+    jacobian[..., 3], jacobian[..., 2] = np.gradient(g_y)
     return ReferenceFields(values, jacobian)
 
 
@@ -154,7 +154,7 @@ def sample(fields: np.ndarray, positions: np.ndarray) -> np.ndarray:
 
 
 def as_complex(vectors: np.ndarray) -> np.ndarray:
-    """View an ``(H, W, 2)`` float32 array of (x, y) as ``(H, W)`` complex64 ``x + iy`` (no copy)."""
+    """View ``(H, W, 2)`` float32 (x, y) as ``(H, W)`` complex64 ``x + iy`` (no copy)."""
     return vectors.view(np.complex64)[..., 0]
 
 
@@ -184,29 +184,31 @@ def evaluate(
     rather than many short loops over a trailing axis of length 2.
     """
     values = sample(fields.values, positions)  # (H, W, 4): G_x, G_y, R, s
-    jac = sample(fields.jacobian, positions).view(np.complex64)  # (H, W, 2): dG/dx, dG/dy
+    jac = sample(fields.jacobian, positions).view(np.complex64)  # (H, W, 2): grad G_x, grad G_y
     gradient = values.view(np.complex64)[..., 0]  # G = G_x + i G_y
-    m_conj = nodes.m_conj
-    # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det, and the same for dG/dx, dG/dy
-    product = gradient * m_conj
-    along_x = jac[..., 0] * m_conj
-    along_y = jac[..., 1] * m_conj
-    grad = np.empty_like(product)
+    # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det
+    product = gradient * nodes.m_conj
     determinant = config.objective in DETERMINANT_OBJECTIVES
     det = cost = None
     if determinant or not direction_only:
         det = np.negative(product.imag)
-    if determinant:  # grad |d| = sign(d) grad d, grad d = -(Im along_x, Im along_y)
-        grad.real, grad.imag = along_x.imag, along_y.imag
+    # the cost gradient is a grad G_x + b grad G_y (+ the intensity term): per-node real
+    # factors a, b, so that each complex vector is touched once
+    if determinant:  # grad |d| = sign(d) (m_y grad G_x - m_x grad G_y)
+        sign = np.sign(det)
         if not direction_only:
             cost = np.abs(det)
-        grad *= np.negative(np.sign(det))
-    else:  # ngf: cost 1 - (G . m)^2, gradient -2 (G . m) J_G^T m, G and m edge-normalised
-        grad.real, grad.imag = along_x.real, along_y.real
+        factor_a, factor_b = sign * nodes.m_y, sign * nodes.m_x
+        np.negative(factor_b, out=factor_b)
+    else:  # ngf: cost 1 - (G . m)^2, gradient -2 (G . m) (m_x grad G_x + m_y grad G_y)
         dot = product.real
         if not direction_only:
             cost = np.subtract(np.float32(1.0), dot * dot)
-        grad *= np.float32(-2.0) * dot
+        factor_a, factor_b = dot * nodes.m_x, dot * nodes.m_y
+        factor_a *= np.float32(-2.0)
+        factor_b *= np.float32(-2.0)
+    grad = jac[..., 0] * factor_a
+    grad += jac[..., 1] * factor_b
     free = None
     scale = values[..., 3]
     if config.intensity_weight > 0:  # + w (R - M)^2, gradient 2 w (R - M) s G

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -92,15 +93,29 @@ def crossing_points(decomposition: Decomposition) -> np.ndarray:
     return np.concatenate(points, axis=0) if points else np.empty((0, 2))
 
 
+def _forward_pairs(array: np.ndarray):
+    """``(a_k, a_n)`` views for every connection of each forward direction (no padding)."""
+    yield array[:, :-1], array[:, 1:]  # (0, 1)
+    yield array[:-1, :], array[1:, :]  # (1, 0)
+    yield array[:-1, :-1], array[1:, 1:]  # (1, 1)
+    yield array[:-1, 1:], array[1:, :-1]  # (1, -1)
+
+
 def count_crossings(classes: np.ndarray) -> int:
     """Number of mesh connections whose nodes have strictly opposite signs."""
-    total = 0
-    for dy, dx in FORWARD:
-        crossed = inside(classes.shape, dy, dx) & (
-            classes.astype(np.int16) * shifted(classes, dy, dx) < 0
-        )
-        total += int(np.count_nonzero(crossed))
-    return total
+    # classes are -1, 0, 1: the product of the two ends is -1 exactly on a crossing
+    return sum(int(np.count_nonzero(np.multiply(a, b, dtype=np.int8) < 0))
+               for a, b in _forward_pairs(classes))
+
+
+def count_regions(classes: np.ndarray) -> int:
+    """Number of 8-connected regions of same-class nodes, as :func:`label_regions` counts.
+
+    OpenCV's connected-component labelling is several times faster than a full
+    :func:`label_regions`, which matters when the count is logged every iteration.
+    """
+    return sum(cv2.connectedComponents((classes == value).view(np.uint8), connectivity=8,
+                                       ltype=cv2.CV_32S)[0] - 1 for value in (-1, 0, 1))
 
 
 def label_regions(classes: np.ndarray) -> tuple[np.ndarray, int]:

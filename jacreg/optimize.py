@@ -17,16 +17,16 @@ import cv2
 import numpy as np
 
 from .config import OptimizeConfig, StopConfig
-from .jacobian import Evaluation, NodeFeatures, ReferenceFields, evaluate
+from .jacobian import Evaluation, NodeFeatures, ReferenceFields, as_complex, as_vectors, evaluate
 from .nullset import (
     OFFSETS,
     Decomposition,
     count_crossings,
     crossing_fraction,
     decompose,
-    label_regions,
     sign_classes,
 )
+from .nullset import count_regions as region_count
 
 DIST_EPS = 1e-3  # px: floor of |p_n - p_k| in the distance weight
 FOLD_HALVINGS = 4  # fold guard: halve an offending step this often, then zero it
@@ -103,28 +103,15 @@ def adapt_lengths(lengths: np.ndarray, step: np.ndarray, previous: np.ndarray,
     return np.where(turn < 0, lengths * STEP_SHRINK, np.where(turn > 0, grown, lengths))
 
 
-class _Padded:
-    """Arrays padded by one node on each side, so that a neighbour is a slice view.
-
-    ``view(a, dy, dx)`` is ``a[i + dy, j + dx]`` for every node; outside the mesh
-    it reads the padding (edge-replicated), which the callers mask out.
-    """
-
-    def __init__(self, shape: tuple[int, int]) -> None:
-        self.h, self.w = shape
-
-    @staticmethod
-    def pad(array: np.ndarray) -> np.ndarray:
-        return np.pad(array, [(1, 1), (1, 1)] + [(0, 0)] * (array.ndim - 2), mode="edge")
-
-    def view(self, padded: np.ndarray, dy: int, dx: int) -> np.ndarray:
-        return padded[1 + dy : 1 + dy + self.h, 1 + dx : 1 + dx + self.w]
+def _pad(array: np.ndarray) -> np.ndarray:
+    """``array`` padded by one node on each side (edge-replicated; callers mask the padding)."""
+    return np.pad(array, 1, mode="edge")
 
 
-def _distance(ax, ay, bx, by) -> np.ndarray:
-    dx = ax - bx
-    dy = ay - by
-    return np.sqrt(dx * dx + dy * dy)
+def _view(padded: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """``padded`` read at each node's ``(dy, dx)`` neighbour: a slice view, no copy."""
+    h, w = padded.shape[0] - 2, padded.shape[1] - 2
+    return padded[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
 
 
 def _clear_border(weight: np.ndarray, dy: int, dx: int) -> np.ndarray:
@@ -138,6 +125,25 @@ def _clear_border(weight: np.ndarray, dy: int, dx: int) -> np.ndarray:
     elif dx == -1:
         weight[:, 0] = 0
     return weight
+
+
+def _distance_weights(pad_pos: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
+    """``1 / max(|p_n - p_k|, eps)`` of every node to each of its 8 neighbours (0 outside).
+
+    The weight of a connection is the same from both ends, so it is computed
+    once per connection (the forward half of the 8-neighbourhood) and read
+    back, shifted, for the opposite direction.
+    """
+    pos = _view(pad_pos, 0, 0)
+    weights = {}
+    for (dy, dx), back in zip(OFFSETS[:4], OFFSETS[4:], strict=True):
+        gap = np.abs(_view(pad_pos, dy, dx) - pos)
+        forward = np.divide(np.float32(1.0), np.maximum(gap, np.float32(DIST_EPS), out=gap),
+                            out=gap)
+        weights[dy, dx] = _clear_border(forward, dy, dx)
+        # node k's weight to k - (dy, dx) is that node's forward weight (zero-padded)
+        weights[back] = _view(np.pad(forward, 1), *back)
+    return weights
 
 
 def neighbour_term(
@@ -157,69 +163,64 @@ def neighbour_term(
     a neighbour across the nullset is replaced by its boundary node (weight
     ``w_dist`` to the crossing, zero velocity), so regions do not interact;
     a signed node next to a near-zero one sees the boundary on that node.
+    Vectors are complex numbers ``x + iy`` here (see :func:`jacreg.jacobian.evaluate`).
     """
     reg = config.regularization
     shape = step.shape[:2]
-    grid = _Padded(shape)
-    px, py = positions[..., 0].copy(), positions[..., 1].copy()
-    pad_px, pad_py = grid.pad(px), grid.pad(py)
+    pos = as_complex(np.ascontiguousarray(positions, dtype=np.float32))
     spring = reg.kind == "spring"
     if spring:
-        ident = identity_positions(shape)
-        carried = [px - ident[..., 0], py - ident[..., 1]]
+        carried = pos - as_complex(identity_positions(shape))
     else:
-        carried = [step[..., 0].copy(), step[..., 1].copy()]
-    pad_carried = [grid.pad(c) for c in carried]
+        carried = as_complex(np.ascontiguousarray(step, dtype=np.float32))
+    pad_carried = _pad(carried)
+    distance = _distance_weights(_pad(pos)) if not spring and reg.distance else None
+    pad_info = None
     if not spring and reg.information:
         floor = np.float32(max(config.damping, 1e-12))
         info = nodes.grad_norm / np.maximum(current.cost, floor)
         if current.free is not None:
             info[current.free] = 0
-        pad_info = grid.pad(info.astype(np.float32))
+        pad_info = _pad(info.astype(np.float32, copy=False))
     if decomposition is not None:
         classes = decomposition.classes
-        pad_classes = grid.pad(classes)
-        frozen_x = decomposition.positions[..., 0]
-        frozen_y = decomposition.positions[..., 1]
-        pad_fx, pad_fy = grid.pad(frozen_x), grid.pad(frozen_y)
-        pad_det = grid.pad(decomposition.det)
-    num_x = np.zeros(shape, np.float32)
-    num_y = np.zeros(shape, np.float32)
+        pad_classes = _pad(classes)
+        frozen = decomposition.positions
+        pad_frozen = _pad(as_complex(np.ascontiguousarray(frozen, dtype=np.float32)))
+        pad_det = _pad(decomposition.det)
+    numerator = np.zeros(shape, np.complex64)
     denominator = np.zeros(shape, np.float32)
     for dy, dx in OFFSETS:
         if spring:
-            weight = np.ones(shape, np.float32)
+            weight = _clear_border(np.ones(shape, np.float32), dy, dx)
+        elif distance is not None:
+            weight = distance[dy, dx].copy() if pad_info is None else (
+                distance[dy, dx] + _view(pad_info, dy, dx))
         else:
             weight = np.zeros(shape, np.float32)
-            if reg.distance:
-                gap = _distance(grid.view(pad_px, dy, dx), grid.view(pad_py, dy, dx), px, py)
-                weight += 1.0 / np.maximum(gap, np.float32(DIST_EPS))
-            if reg.information:
-                weight += grid.view(pad_info, dy, dx)
+            weight += _view(pad_info, dy, dx)
         _clear_border(weight, dy, dx)
         if decomposition is not None:
-            neighbour = grid.view(pad_classes, dy, dx)
+            neighbour = _view(pad_classes, dy, dx)
             boundary = _boundary_weight(
-                classes, neighbour, decomposition.det, grid.view(pad_det, dy, dx),
-                frozen_x, frozen_y, grid.view(pad_fx, dy, dx), grid.view(pad_fy, dy, dx),
-                px, py,
+                classes, neighbour, decomposition.det, _view(pad_det, dy, dx),
+                _view(pad_frozen, 0, 0), _view(pad_frozen, dy, dx), pos,
             )
             weight[classes != neighbour] = 0
             if not spring:
                 denominator += _clear_border(boundary, dy, dx)
-        num_x += weight * grid.view(pad_carried[0], dy, dx)
-        num_y += weight * grid.view(pad_carried[1], dy, dx)
+        numerator += weight * _view(pad_carried, dy, dx)
         denominator += weight
-    safe = np.where(denominator > 0, denominator, np.float32(1.0))
-    mean_x, mean_y = num_x / safe, num_y / safe
+    mean = np.divide(numerator, denominator, out=np.zeros_like(numerator),
+                     where=denominator > 0)
     if spring:
-        stiffness = np.float32(reg.spring_stiffness)
-        mean_x = np.where(denominator > 0, stiffness * (mean_x - carried[0]), 0)
-        mean_y = np.where(denominator > 0, stiffness * (mean_y - carried[1]), 0)
-    return np.stack([mean_x, mean_y], axis=-1).astype(np.float32, copy=False)
+        mean -= carried
+        mean *= np.float32(reg.spring_stiffness)
+        mean[denominator <= 0] = 0
+    return as_vectors(mean)
 
 
-def _boundary_weight(classes, neighbour, det_k, det_n, fx, fy, fnx, fny, px, py) -> np.ndarray:
+def _boundary_weight(classes, neighbour, det_k, det_n, frozen_k, frozen_n, pos) -> np.ndarray:
     """Distance weight of the boundary node between each node and one neighbour.
 
     Opposite signs: the node sits at the linear zero crossing of the frozen
@@ -227,7 +228,7 @@ def _boundary_weight(classes, neighbour, det_k, det_n, fx, fy, fnx, fny, px, py)
     near-zero one: the boundary is the near-zero node. Elsewhere 0. Only the
     few nodes next to the nullset are computed.
     """
-    crossed = classes.astype(np.int16) * neighbour < 0
+    crossed = np.multiply(classes, neighbour, dtype=np.int8) < 0
     edge_of_zero = (neighbour == 0) & (classes != 0)
     weight = np.zeros(classes.shape, np.float32)
     where = np.nonzero(crossed | edge_of_zero)
@@ -235,10 +236,9 @@ def _boundary_weight(classes, neighbour, det_k, det_n, fx, fy, fnx, fny, px, py)
         return weight
     t = crossing_fraction(det_k[where], det_n[where]).astype(np.float32)
     t[edge_of_zero[where]] = 1.0
-    bx = fx[where] + t * (fnx[where] - fx[where])
-    by = fy[where] + t * (fny[where] - fy[where])
-    gap = _distance(bx, by, px[where], py[where])
-    weight[where] = 1.0 / np.maximum(gap, np.float32(DIST_EPS))
+    at_k = frozen_k[where]
+    boundary = at_k + t * (frozen_n[where] - at_k)
+    weight[where] = 1.0 / np.maximum(np.abs(boundary - pos[where]), np.float32(DIST_EPS))
     return weight
 
 
@@ -249,6 +249,8 @@ def smooth_field(vectors: np.ndarray, sigma: float,
     With ``classes`` (the local modes) each sign class is smoothed on its own by
     normalised convolution, ``G * (v m_c) / G * m_c`` for the mask ``m_c`` of
     class ``c``, so no node is moved by nodes on the other side of the nullset.
+    The masks sum to one and the filter is linear, so the positive class's two
+    blurs are the whole field's minus the others'.
     """
     if sigma <= 0:
         return vectors
@@ -259,14 +261,23 @@ def smooth_field(vectors: np.ndarray, sigma: float,
 
     if classes is None:
         return blur(vectors)
-    out = np.empty_like(vectors)
-    for value in (-1, 0, 1):
-        mask = classes == value
+    rest_total = blur(vectors)
+    rest_weight = np.ones(classes.shape, np.float32)
+    out = np.zeros_like(vectors)
+    for value in (-1, 0):
+        mask = (classes == value).astype(np.float32)
         if not mask.any():
             continue
-        weight = blur(mask.astype(np.float32))
-        total = blur(vectors * mask[..., None].astype(np.float32))
-        out[mask] = total[mask] / np.maximum(weight[mask], np.float32(1e-12))[:, None]
+        weight = blur(mask)
+        total = blur(vectors * mask[..., None])
+        rest_total -= total
+        rest_weight -= weight
+        # m_c * total / weight, where the node is in class c (weight >= the kernel's centre)
+        mask /= np.maximum(weight, np.float32(1e-12))
+        out += total * mask[..., None]
+    mask = (classes == 1).astype(np.float32)
+    mask /= np.maximum(rest_weight, np.float32(1e-12))
+    out += rest_total * mask[..., None]
     return out
 
 
@@ -276,13 +287,13 @@ def triangle_areas(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Cell corners a=(i, j), b=(i, j+1), c=(i+1, j+1), e=(i+1, j); triangles
     (a, b, c) and (a, c, e). Both are positive for the undeformed mesh.
     """
-    x = np.ascontiguousarray(positions[..., 0])
-    y = np.ascontiguousarray(positions[..., 1])
-    # edge vectors from corner a
-    abx, aby = x[:-1, 1:] - x[:-1, :-1], y[:-1, 1:] - y[:-1, :-1]
-    acx, acy = x[1:, 1:] - x[:-1, :-1], y[1:, 1:] - y[:-1, :-1]
-    aex, aey = x[1:, :-1] - x[:-1, :-1], y[1:, :-1] - y[:-1, :-1]
-    return abx * acy - aby * acx, acx * aey - acy * aex
+    z = as_complex(np.ascontiguousarray(positions, dtype=np.float32))
+    corner = z[:-1, :-1]
+    # edge vectors from corner a as complex numbers; cross(u, v) = Im(conj(u) v)
+    ab, ac, ae = z[:-1, 1:] - corner, z[1:, 1:] - corner, z[1:, :-1] - corner
+    upper = np.multiply(np.conjugate(ab, out=ab), ac, out=ab).imag
+    lower = np.multiply(np.conjugate(ac, out=ac), ae, out=ac).imag
+    return upper, lower
 
 
 def _nodes_of(upper: np.ndarray, lower: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -296,13 +307,11 @@ def _nodes_of(upper: np.ndarray, lower: np.ndarray, shape: tuple[int, int]) -> n
     return nodes
 
 
-def _cell_areas(x: np.ndarray, y: np.ndarray, rows: np.ndarray, cols: np.ndarray):
-    """Signed areas (x2) of both triangles of the cells ``(rows, cols)`` only."""
-    ax, ay = x[rows, cols], y[rows, cols]
-    abx, aby = x[rows, cols + 1] - ax, y[rows, cols + 1] - ay
-    acx, acy = x[rows + 1, cols + 1] - ax, y[rows + 1, cols + 1] - ay
-    aex, aey = x[rows + 1, cols] - ax, y[rows + 1, cols] - ay
-    return abx * acy - aby * acx, acx * aey - acy * aex
+def _cell_areas(z: np.ndarray, cells: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Signed areas (x2) of both triangles of the given cells (flat indices into the node grid)."""
+    corner = z[cells]
+    ab, ac, ae = z[cells + 1] - corner, z[cells + width + 1] - corner, z[cells + width] - corner
+    return (np.conjugate(ab) * ac).imag, (np.conjugate(ac) * ae).imag
 
 
 def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
@@ -312,36 +321,43 @@ def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     halved, up to four times, then set to zero; only triangles positive before
     the step count, so a mesh that is folded already cannot stall the loop.
     After the first whole-mesh check only the cells around shortened nodes are
-    checked again: the other triangles did not change.
+    checked again (the other triangles did not change), as flat index arrays,
+    so each further round costs in proportion to the offending nodes.
     """
     shape = positions.shape[:2]
+    h, w = shape
     ok_upper, ok_lower = (area > 0 for area in triangle_areas(positions))
     upper, lower = triangle_areas(positions + velocity)
     offenders = _nodes_of(ok_upper & (upper <= 0), ok_lower & (lower <= 0), shape)
     if not offenders.any():
         return velocity
-    x = np.ascontiguousarray(positions[..., 0])
-    y = np.ascontiguousarray(positions[..., 1])
-    vx = velocity[..., 0].copy()
-    vy = velocity[..., 1].copy()
+    start = as_complex(np.ascontiguousarray(positions, dtype=np.float32)).ravel()
+    step = as_complex(np.array(velocity, dtype=np.float32)).ravel()  # a copy we may shorten
+    # triangle validity per cell, indexed by the cell's top-left node (flat, width w)
+    ok_up = np.zeros(h * w, bool)
+    ok_low = np.zeros(h * w, bool)
+    ok_up.reshape(shape)[:-1, :-1] = ok_upper
+    ok_low.reshape(shape)[:-1, :-1] = ok_lower
+    nodes = np.flatnonzero(offenders)
     attempt = 0
-    while offenders.any():
-        factor = np.float32(0.5) if attempt < FOLD_HALVINGS else np.float32(0.0)
-        vx[offenders] *= factor
-        vy[offenders] *= factor
+    while nodes.size:
+        step[nodes] *= np.float32(0.5) if attempt < FOLD_HALVINGS else np.float32(0.0)
         attempt += 1
-        # the cells having a shortened node as a corner
-        touched = offenders[:-1, :-1] | offenders[:-1, 1:] | offenders[1:, :-1] | offenders[1:, 1:]
-        rows, cols = np.nonzero(touched)
-        up, low = _cell_areas(x + vx, y + vy, rows, cols)
-        flip_up = ok_upper[rows, cols] & (up <= 0)
-        flip_low = ok_lower[rows, cols] & (low <= 0)
-        offenders = np.zeros(shape, dtype=bool)
-        for flags, corners in ((flip_up | flip_low, ((0, 0), (1, 1))), (flip_up, ((0, 1),)),
-                               (flip_low, ((1, 0),))):
-            for dr, dc in corners:
-                offenders[rows[flags] + dr, cols[flags] + dc] = True
-    return np.stack([vx, vy], axis=-1)
+        # the cells having a shortened node as a corner: top-left at node - (0|1, 0|w)
+        row, col = np.divmod(nodes, w)
+        cells = []
+        for d_row, d_col in ((0, 0), (0, -1), (-1, 0), (-1, -1)):
+            valid = ((row + d_row >= 0) & (row + d_row < h - 1)
+                     & (col + d_col >= 0) & (col + d_col < w - 1))
+            cells.append(nodes[valid] + d_row * w + d_col)
+        cells = np.unique(np.concatenate(cells))
+        up, low = _cell_areas(start + step, cells, w)
+        flip_up = ok_up[cells] & (up <= 0)
+        flip_low = ok_low[cells] & (low <= 0)
+        either = cells[flip_up | flip_low]
+        nodes = np.unique(np.concatenate([either, either + w + 1, cells[flip_up] + 1,
+                                          cells[flip_low] + w]))
+    return as_vectors(step.reshape(shape))
 
 
 def fold_fraction(positions: np.ndarray) -> float:
@@ -371,20 +387,35 @@ def node_velocity(
     reg = config.regularization
     if step is None:
         step = gradient_step(fields, nodes, positions, current, config)
-    velocity = step
     if reg.weight > 0 and reg.kind != "gaussian":
-        term = neighbour_term(step, positions, current, nodes, config, decomposition)
-        velocity = step + np.float32(reg.weight) * term
+        velocity = neighbour_term(step, positions, current, nodes, config, decomposition)
+        velocity *= np.float32(reg.weight)
+        velocity += step
+    else:
+        velocity = step.copy()  # the caller may keep ``step``; the rest works in place
     classes = decomposition.classes if decomposition is not None else None
     velocity = smooth_field(velocity, reg.fluid_sigma, classes)
     if reg.elastic_sigma > 0:
         grid = identity_positions(positions.shape[:2]) if grid is None else grid
-        target = grid + smooth_field(positions + velocity - grid, reg.elastic_sigma, classes)
-        velocity = target - positions
-    velocity = keep_inside(positions, velocity)
+        velocity += positions
+        velocity -= grid  # the displacement the step leads to, smoothed
+        target = smooth_field(velocity, reg.elastic_sigma, classes)
+        target += grid
+    else:
+        target = np.add(velocity, positions, out=velocity)
+    velocity = np.subtract(_clip_inside(target), positions, out=target)
     if config.fold_guard:
         velocity = fold_guard(positions, velocity)
     return velocity
+
+
+def _clip_inside(target: np.ndarray) -> np.ndarray:
+    """Clip ``(H, W, 2)`` positions in place to the image and margin (see :func:`keep_inside`)."""
+    h, w = target.shape[:2]
+    margin_x, margin_y = max(2.0, 0.1 * w), max(2.0, 0.1 * h)
+    np.clip(target[..., 0], -margin_x, w - 1 + margin_x, out=target[..., 0])
+    np.clip(target[..., 1], -margin_y, h - 1 + margin_y, out=target[..., 1])
+    return target
 
 
 def keep_inside(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
@@ -394,12 +425,7 @@ def keep_inside(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     direction field can carry a node away for ever. The margin (a tenth of each
     side, at least 2 px) lets border nodes follow content that moves out.
     """
-    h, w = positions.shape[:2]
-    margin_x, margin_y = max(2.0, 0.1 * w), max(2.0, 0.1 * h)
-    target = positions + velocity
-    np.clip(target[..., 0], -margin_x, w - 1 + margin_x, out=target[..., 0])
-    np.clip(target[..., 1], -margin_y, h - 1 + margin_y, out=target[..., 1])
-    return target - positions
+    return _clip_inside(positions + velocity) - positions
 
 
 # ---------------------------------------------------------------------------
@@ -467,8 +493,8 @@ class SadOscillation:
 
 
 def _record(iteration: int, ev: Evaluation, mean_step: float, classes: np.ndarray,
-            count_regions: bool) -> IterationRecord:
-    regions = label_regions(classes)[1] if count_regions else 0
+            with_regions: bool) -> IterationRecord:
+    regions = region_count(classes) if with_regions else 0
     abs_det = np.abs(ev.det)
     return IterationRecord(
         iteration=iteration,
@@ -548,7 +574,7 @@ def run_cycle(
                                  decomposition if local else None, grid, step)
         positions = positions + velocity
         current = evaluate(fields, nodes, positions, config)
-        mean_step = float(np.mean(np.sqrt((velocity * velocity).sum(axis=-1))))
+        mean_step = float(np.mean(np.abs(as_complex(velocity)), dtype=np.float64))
         classes = (sign_classes(current.det, config.near_zero)
                    if mode != "local-rigid" else decomposition.classes)
         record = _record(iteration, current, mean_step, classes, count_regions)

@@ -18,7 +18,7 @@ from scipy import ndimage
 #: Intensity of reference pixels that no deformed triangle covers.
 FILL_VALUE = 0.0
 _INSIDE_EPS = 1e-9
-_CHUNK = 1 << 18  # candidate pixels per vectorised batch (bounds the temporaries)
+_CHUNK = 1 << 16  # candidate pixels per vectorised batch (bounds the temporaries)
 
 
 def mesh_triangles(shape: tuple[int, int]) -> np.ndarray:
@@ -40,7 +40,7 @@ def triangle_batches(keep: np.ndarray, costs: np.ndarray, chunk: int):
     """
     if keep.size == 0:
         return
-    total = np.cumsum(costs)
+    total = np.cumsum(costs, dtype=np.int64)
     stops = np.searchsorted(total, np.arange(chunk, total[-1] + chunk, chunk))
     start = 0
     for stop in np.unique(np.append(stops, keep.size)):
@@ -99,23 +99,27 @@ def rasterize(
     """
     h_out, w_out = out_shape
     shape = positions.shape[:2]
-    xs_plane = np.ascontiguousarray(positions[..., 0], dtype=np.float64)
-    ys_plane = np.ascontiguousarray(positions[..., 1], dtype=np.float64)
-    x0 = np.clip(np.ceil(_corner_bounds(xs_plane, True) - _INSIDE_EPS), 0, w_out).astype(np.int32)
-    x1 = np.clip(np.floor(_corner_bounds(xs_plane, False) + _INSIDE_EPS), -1, w_out - 1
-                 ).astype(np.int32)
-    widths = np.maximum(x1 - x0 + 1, 0)
-    del x1
-    y0 = np.clip(np.ceil(_corner_bounds(ys_plane, True) - _INSIDE_EPS), 0, h_out).astype(np.int32)
-    y1 = np.clip(np.floor(_corner_bounds(ys_plane, False) + _INSIDE_EPS), -1, h_out - 1
-                 ).astype(np.int32)
-    counts = widths.astype(np.int64) * np.maximum(y1 - y0 + 1, 0)
-    del y1
-    keep = np.flatnonzero(counts > 0)
+    # float32 planes are exact copies of the positions; bounds and batches widen to float64
+    xs_plane = np.ascontiguousarray(positions[..., 0], dtype=np.float32)
+    ys_plane = np.ascontiguousarray(positions[..., 1], dtype=np.float32)
+
+    def pixel_bound(plane: np.ndarray, low: bool, limit: int) -> np.ndarray:
+        bound = _corner_bounds(plane, low).astype(np.float64)
+        if low:
+            return np.clip(np.ceil(bound - _INSIDE_EPS), 0, limit).astype(np.int32)
+        return np.clip(np.floor(bound + _INSIDE_EPS), -1, limit - 1).astype(np.int32)
+
+    x0 = pixel_bound(xs_plane, True, w_out)
+    widths = np.maximum(pixel_bound(xs_plane, False, w_out) - x0 + 1, 0)
+    y0 = pixel_bound(ys_plane, True, h_out)
+    heights = np.maximum(pixel_bound(ys_plane, False, h_out) - y0 + 1, 0)
+    counts = widths * heights  # int32: a triangle's bounding box fits
+    del heights
+    keep = np.flatnonzero(counts > 0).astype(np.int32)
     xs_flat, ys_flat = xs_plane.ravel(), ys_plane.ravel()
     flat_values = np.asarray(values, dtype=np.float64).ravel()
     interpolated = np.zeros(h_out * w_out)
-    source = np.zeros((h_out * w_out, 2))
+    source = np.zeros((h_out * w_out, 2), dtype=np.float32)
     covered = np.zeros(h_out * w_out, dtype=bool)
     for batch in triangle_batches(keep, counts[keep], _CHUNK):
         n = counts[batch]
@@ -124,7 +128,7 @@ def rasterize(
         px = x0[tri] + local % widths[tri]
         py = y0[tri] + local // widths[tri]
         vid = triangle_vertices(tri, shape)
-        tx, ty = xs_flat[vid], ys_flat[vid]
+        tx, ty = xs_flat[vid].astype(np.float64), ys_flat[vid].astype(np.float64)
         denom = (ty[:, 1] - ty[:, 2]) * (tx[:, 0] - tx[:, 2]) + (tx[:, 2] - tx[:, 1]) * (
             ty[:, 0] - ty[:, 2])
         with np.errstate(divide="ignore", invalid="ignore"):  # degenerate: no pixel hit
@@ -167,10 +171,9 @@ def render(matching: np.ndarray, positions: np.ndarray) -> Rendering:
     shape = matching.shape
     interpolated, source, covered = rasterize(positions, matching, shape)
     warped = np.where(covered, interpolated, FILL_VALUE)
-    grid_y, grid_x = np.mgrid[0 : shape[0], 0 : shape[1]]
-    field = np.empty(source.shape, dtype=np.float32)
-    field[..., 0] = source[..., 0] - grid_x
-    field[..., 1] = source[..., 1] - grid_y
+    field = source  # float32, turned into the displacement in place
+    field[..., 0] -= np.arange(shape[1], dtype=np.float32)
+    field[..., 1] -= np.arange(shape[0], dtype=np.float32)[:, None]
     if not covered.all() and covered.any():
         iy, ix = ndimage.distance_transform_edt(~covered, return_distances=False,
                                                 return_indices=True)

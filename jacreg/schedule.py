@@ -7,6 +7,8 @@ previous cycle's node positions, and collects what comes back.
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -84,7 +86,8 @@ class RegistrationResult:
     original, final : ndarray, shape (H, W, 2)
         Node positions (x, y) before and after the run.
     cycle_positions : list of ndarray
-        Node positions at the end of each cycle.
+        Node positions at the end of each cycle. In large runs all but the last
+        are read-only memory maps of unlinked temporary files (see :func:`spilled`).
     history : list of dict
         One row per iteration (the columns of ``sad.csv``).
     rendering : Rendering
@@ -150,6 +153,32 @@ def cycle_settings(config: RunConfig, blur: int) -> OptimizeConfig:
     return config.optimize.model_copy(update={"regularization": reg.model_copy(update=widened)})
 
 
+#: Cycle-end positions of at least this many bytes are kept on disk, not in memory.
+SPILL_BYTES = 4 << 20
+
+
+def spilled(array: np.ndarray) -> np.ndarray:
+    """``array`` moved to a read-only memory map of an unlinked temporary file.
+
+    A long schedule keeps every cycle's end positions (for ``nodes.npz``); at
+    8 bytes per node and cycle they would dominate the memory of a large run.
+    On disk they cost no resident memory until read. Small arrays stay as they are.
+    """
+    if array.nbytes < SPILL_BYTES:
+        return array
+    handle, name = tempfile.mkstemp(prefix="jacreg-cycle-", suffix=".npy")
+    try:
+        with os.fdopen(handle, "wb") as stream:
+            np.save(stream, array)
+        mapped = np.load(name, mmap_mode="r")
+    finally:
+        try:
+            os.unlink(name)  # POSIX keeps the mapping; elsewhere the file may stay
+        except OSError:
+            pass
+    return mapped
+
+
 def run_schedule(
     reference: np.ndarray,
     matching: np.ndarray,
@@ -193,6 +222,8 @@ def run_schedule(
                                  cycle.optimize_time_s, cycle.decomposition_final.classes,
                                  crossing_points(cycle.decomposition_final), cycle.snapshots))
             positions = cycle.positions
+            if len(ends) > 1:  # only the newest end is needed in memory
+                ends[-2].positions = spilled(ends[-2].positions)
             if bar is not None:
                 bar.update(1)
     finally:
@@ -254,6 +285,16 @@ def register(
     cycles = outcome.cycles
     original = identity_positions(reference.shape)
     final = cycles[-1].positions
+    # the objective's figures first, so the fields are freed before the rendering
+    at_start = evaluate(outcome.fields, outcome.nodes, original, config.optimize)
+    sad = (float(np.abs(at_start.det).sum()), 0.0)
+    cost = (float(at_start.cost.sum()), 0.0)
+    del at_start
+    at_end = evaluate(outcome.fields, outcome.nodes, final, config.optimize)
+    sad = (sad[0], float(np.abs(at_end.det).sum()))
+    cost = (cost[0], float(at_end.cost.sum()))
+    del at_end
+    outcome.fields = outcome.nodes = None
     rendering = render(matching, final)
     history = []
     snapshots = []
@@ -266,9 +307,6 @@ def register(
             history.append(row)
         snapshots.extend((offset + it, pos) for it, pos in cycle.snapshots)
         offset += cycle.iterations
-    fields, nodes = outcome.fields, outcome.nodes
-    at_start = evaluate(fields, nodes, original, config.optimize)
-    at_end = evaluate(fields, nodes, final, config.optimize)
     result = RegistrationResult(
         config=config,
         reference=reference,
@@ -292,8 +330,8 @@ def register(
     )
     result.metrics = compute_metrics(
         result,
-        sad=(float(np.abs(at_start.det).sum()), float(np.abs(at_end.det).sum())),
-        cost=(float(at_start.cost.sum()), float(at_end.cost.sum())),
+        sad=sad,
+        cost=cost,
         ground_truth=ground_truth,
         wall_time_s=time.perf_counter() - started,
     )
