@@ -1,0 +1,156 @@
+"""The vectorised hot path against plain float64 formulas, and its helpers.
+
+``jacobian.evaluate`` works on complex-number views of interleaved samples and
+``optimize`` reuses connection weights and checks folds sparsely; these tests
+pin each to the straightforward computation it replaces.
+"""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from jacreg.config import OptimizeConfig
+from jacreg.jacobian import evaluate, image_gradient, node_features, reference_fields
+from jacreg.nullset import count_regions, label_regions
+from jacreg.optimize import (
+    fold_guard,
+    identity_positions,
+    neighbour_term,
+    triangle_areas,
+)
+from jacreg.schedule import spilled
+
+
+def _smooth_images(shape=(24, 28), seed=0):
+    rng = np.random.default_rng(seed)
+    ref, mat = (ndimage.gaussian_filter(rng.random(shape), 2.5) for _ in range(2))
+    return ref / ref.max(), mat / mat.max()
+
+
+def _at(plane, positions):
+    """Bilinear samples of a float64 plane at (x, y) positions, border replicated."""
+    coords = [positions[..., 1].astype(np.float64), positions[..., 0].astype(np.float64)]
+    return ndimage.map_coordinates(plane, coords, order=1, mode="nearest")
+
+
+def _expected(ref, mat, positions, config):
+    """Cost and unit descent direction from the formulas of METHOD sections 2 and 9."""
+    ref_x, ref_y = image_gradient(ref)
+    if config.objective == "determinant":  # raw gradients; else edge-normalised ones
+        g_x, g_y = ref_x, ref_y
+        scale = np.ones_like(ref)
+        m_x, m_y = image_gradient(mat)
+    else:
+        eps2 = config.edge_eps ** 2
+        norm = np.sqrt(ref_x ** 2 + ref_y ** 2 + eps2)
+        g_x, g_y = ref_x / norm, ref_y / norm
+        scale = norm  # grad R = scale * G: jacreg samples G and the scale, not grad R
+        mat_x, mat_y = image_gradient(mat)
+        mat_norm = np.sqrt(mat_x ** 2 + mat_y ** 2 + eps2)
+        m_x, m_y = mat_x / mat_norm, mat_y / mat_norm
+    gxy, gxx = np.gradient(g_x)
+    gyy, gyx = np.gradient(g_y)
+    s = {name: _at(plane, positions) for name, plane in
+         dict(gx=g_x, gy=g_y, gxx=gxx, gxy=gxy, gyx=gyx, gyy=gyy, r=ref, s=scale).items()}
+    det = s["gx"] * m_y - s["gy"] * m_x
+    if config.objective != "ngf":
+        cost = np.abs(det)
+        grad_x = np.sign(det) * (s["gxx"] * m_y - s["gyx"] * m_x)
+        grad_y = np.sign(det) * (s["gxy"] * m_y - s["gyy"] * m_x)
+    else:
+        dot = s["gx"] * m_x + s["gy"] * m_y
+        cost = 1 - dot ** 2
+        grad_x = -2 * dot * (s["gxx"] * m_x + s["gyx"] * m_y)
+        grad_y = -2 * dot * (s["gxy"] * m_x + s["gyy"] * m_y)
+    w = config.intensity_weight
+    residual = s["r"] - mat
+    cost = cost + w * residual ** 2
+    grad_x = grad_x + 2 * w * residual * s["s"] * s["gx"]
+    grad_y = grad_y + 2 * w * residual * s["s"] * s["gy"]
+    norm = np.hypot(grad_x, grad_y)
+    direction = -np.stack([grad_x, grad_y], axis=-1) / norm[..., None]
+    return det, cost, direction
+
+
+@pytest.mark.parametrize(("objective", "intensity"), [
+    ("determinant", 0.0), ("ngf", 0.0), ("ngf", 1000.0), ("normalized-determinant", 50.0)])
+def test_evaluate_matches_the_formulas_in_float64(objective, intensity):
+    ref, mat = _smooth_images()
+    config = OptimizeConfig(objective=objective, intensity_weight=intensity)
+    # offsets that are multiples of 1/32 px, where OpenCV's bilinear weights are exact
+    positions = identity_positions(ref.shape) + np.array([0.5, 0.25], np.float32)
+    ev = evaluate(reference_fields(ref, config), node_features(mat, config), positions, config)
+    det, cost, direction = _expected(ref, mat, positions, config)
+    np.testing.assert_allclose(ev.det, det, atol=2e-5 * np.abs(det).max())
+    np.testing.assert_allclose(ev.cost, cost, rtol=1e-3, atol=1e-5 * cost.max())
+    np.testing.assert_allclose(ev.direction, direction, atol=2e-3)
+    assert np.allclose(np.linalg.norm(ev.direction, axis=-1), 1, atol=1e-5)
+
+
+def test_direction_only_gives_the_same_direction():
+    ref, mat = _smooth_images()
+    config = OptimizeConfig()
+    fields, nodes = reference_fields(ref, config), node_features(mat, config)
+    positions = identity_positions(ref.shape) + np.float32(0.3)
+    full = evaluate(fields, nodes, positions, config)
+    lean = evaluate(fields, nodes, positions, config, direction_only=True)
+    np.testing.assert_array_equal(full.direction, lean.direction)
+    assert lean.cost is None
+
+
+def test_neighbour_average_matches_a_direct_loop_over_neighbours():
+    """The symmetric distance weights give the METHOD's weighted neighbour mean."""
+    rng = np.random.default_rng(3)
+    shape = (7, 9)
+    positions = identity_positions(shape) + rng.normal(0, 0.2, (*shape, 2)).astype(np.float32)
+    step = rng.normal(0, 0.5, (*shape, 2)).astype(np.float32)
+    config = OptimizeConfig.model_validate(
+        {"regularization": {"distance": True, "information": False}})
+    term = neighbour_term(step, positions, None, None, config, None)
+    expected = np.zeros_like(term)
+    for i in range(shape[0]):  # the slow reference, on purpose
+        for j in range(shape[1]):
+            num, den = np.zeros(2), 0.0
+            for di in (-1, 0, 1):
+                for dj in (-1, 0, 1):
+                    n_i, n_j = i + di, j + dj
+                    if (di, dj) == (0, 0) or not (0 <= n_i < shape[0] and 0 <= n_j < shape[1]):
+                        continue
+                    weight = 1 / max(np.linalg.norm(positions[n_i, n_j] - positions[i, j]), 1e-3)
+                    num += weight * step[n_i, n_j]
+                    den += weight
+            expected[i, j] = num / den
+    np.testing.assert_allclose(term, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_fold_guard_leaves_no_flipped_triangle_under_a_violent_step():
+    rng = np.random.default_rng(5)
+    positions = identity_positions((40, 50))
+    velocity = rng.normal(0, 0.8, positions.shape).astype(np.float32)
+    assert min(a.min() for a in triangle_areas(positions + velocity)) <= 0
+    guarded = fold_guard(positions, velocity)
+    assert min(a.min() for a in triangle_areas(positions + guarded)) > 0
+    # steps are only ever shortened, by powers of two or to zero
+    ratio = np.divide(guarded, velocity, out=np.ones_like(velocity), where=velocity != 0)
+    assert set(np.unique(np.round(ratio, 6))) <= {0.0, 0.0625, 0.125, 0.25, 0.5, 1.0}
+    assert np.mean(np.all(guarded == velocity, axis=-1)) > 0.05
+
+
+def test_region_count_of_opencv_equals_scipy_labels():
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        field = ndimage.gaussian_filter(rng.normal(size=(60, 45)), 2.0)
+        classes = np.sign(field).astype(np.int8)
+        classes[np.abs(field) < 0.02] = 0
+        assert count_regions(classes) == label_regions(classes)[1]
+
+
+def test_spilled_arrays_equal_their_source_and_small_ones_stay(monkeypatch):
+    import jacreg.schedule as schedule
+
+    small = np.arange(12, dtype=np.float32).reshape(2, 3, 2)
+    assert spilled(small) is small
+    monkeypatch.setattr(schedule, "SPILL_BYTES", 0)
+    mapped = spilled(small)
+    assert mapped is not small and not mapped.flags.writeable
+    np.testing.assert_array_equal(mapped, small)
