@@ -163,6 +163,17 @@ def as_vectors(values: np.ndarray) -> np.ndarray:
     return values[..., None].view(np.float32)
 
 
+#: Nodes per band of the banded evaluation: a band's temporaries (about 100 bytes
+#: per node) then stay in the core's cache instead of streaming through memory.
+BAND_NODES = 1 << 14
+
+
+def row_bands(shape: tuple[int, int]) -> list[slice]:
+    """Consecutive row slices of about :data:`BAND_NODES` nodes covering ``shape``."""
+    rows = max(1, BAND_NODES // max(1, shape[1]))
+    return [slice(start, min(start + rows, shape[0])) for start in range(0, shape[0], rows)]
+
+
 def evaluate(
     fields: ReferenceFields,
     nodes: NodeFeatures,
@@ -176,18 +187,52 @@ def evaluate(
     The descent direction is ``-∇_p c / |∇_p c|`` (zero where the gradient is ~0),
     so that the RK4 step length ``h`` is a length in pixels (METHOD section 3).
     ``direction_only`` skips the cost and determinant where the caller needs
-    only the direction (the inner Runge–Kutta stages).
-
-    Every pass over the nodes costs memory bandwidth, which is what bounds this
-    function, so 2-vectors are handled as complex numbers ``x + iy``: numpy
-    then runs each vector operation as one pass over contiguous (H, W) arrays
-    rather than many short loops over a trailing axis of length 2.
+    only the direction. Nodes are evaluated in bands of rows (:func:`row_bands`);
+    see :func:`evaluate_rows` for the arithmetic.
     """
-    values = sample(fields.values, positions)  # (H, W, 4): G_x, G_y, R, s
-    jac = sample(fields.jacobian, positions).view(np.complex64)  # (H, W, 2): grad G_x, grad G_y
+    shape = positions.shape[:2]
+    positions = np.ascontiguousarray(positions, dtype=np.float32)
+    direction = np.empty((*shape, 2), dtype=np.float32)
+    det = cost = free = None
+    for rows in row_bands(shape):
+        part = evaluate_rows(fields, nodes, rows, positions[rows], config,
+                             direction_only=direction_only)
+        direction[rows] = as_vectors(part.direction)
+        if part.det is not None:
+            det = np.empty(shape, np.float32) if det is None else det
+            det[rows] = part.det
+        if part.cost is not None:
+            cost = np.empty(shape, np.float32) if cost is None else cost
+            cost[rows] = part.cost
+        if part.free is not None:
+            free = np.zeros(shape, bool) if free is None else free
+            free[rows] = part.free
+    return Evaluation(det=det, cost=cost, direction=direction, free=free)
+
+
+def evaluate_rows(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    rows: slice,
+    positions: np.ndarray,
+    config: OptimizeConfig,
+    *,
+    direction_only: bool = False,
+) -> Evaluation:
+    """:func:`evaluate` for the nodes of ``rows`` only, at their ``positions`` (a band).
+
+    The direction is returned as complex ``x + iy`` (``(h, W)`` complex64).
+    Every pass over the nodes costs memory bandwidth, which is what bounds this
+    function, so 2-vectors are handled as complex numbers: numpy then runs each
+    vector operation as one pass over contiguous arrays rather than many short
+    loops over a trailing axis of length 2.
+    """
+    values = sample(fields.values, positions)  # (h, W, 4): G_x, G_y, R, s
+    jac = sample(fields.jacobian, positions).view(np.complex64)  # (h, W, 2): grad G_x, G_y
     gradient = values.view(np.complex64)[..., 0]  # G = G_x + i G_y
+    m_x, m_y = nodes.m_x[rows], nodes.m_y[rows]
     # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det
-    product = gradient * nodes.m_conj
+    product = gradient * nodes.m_conj[rows]
     determinant = config.objective in DETERMINANT_OBJECTIVES
     det = cost = None
     if determinant or not direction_only:
@@ -198,22 +243,21 @@ def evaluate(
         sign = np.sign(det)
         if not direction_only:
             cost = np.abs(det)
-        factor_a, factor_b = sign * nodes.m_y, sign * nodes.m_x
+        factor_a, factor_b = sign * m_y, sign * m_x
         np.negative(factor_b, out=factor_b)
     else:  # ngf: cost 1 - (G . m)^2, gradient -2 (G . m) (m_x grad G_x + m_y grad G_y)
         dot = product.real
         if not direction_only:
             cost = np.subtract(np.float32(1.0), dot * dot)
-        factor_a, factor_b = dot * nodes.m_x, dot * nodes.m_y
-        factor_a *= np.float32(-2.0)
-        factor_b *= np.float32(-2.0)
+        dot = dot * np.float32(-2.0)
+        factor_a, factor_b = dot * m_x, dot * m_y
     grad = jac[..., 0] * factor_a
     grad += jac[..., 1] * factor_b
     free = None
     scale = values[..., 3]
     if config.intensity_weight > 0:  # + w (R - M)^2, gradient 2 w (R - M) s G
         weight = np.float32(config.intensity_weight)
-        residual = np.subtract(values[..., 2], nodes.value)
+        residual = np.subtract(values[..., 2], nodes.value[rows])
         if not direction_only:
             cost += weight * residual * residual
         residual *= 2 * weight
@@ -222,7 +266,8 @@ def evaluate(
     if config.plateau_threshold > 0:
         raw_norm = np.abs(gradient)
         raw_norm *= scale
-        free = (raw_norm < config.plateau_threshold) | (nodes.grad_norm < config.plateau_threshold)
+        free = ((raw_norm < config.plateau_threshold)
+                | (nodes.grad_norm[rows] < config.plateau_threshold))
     # unit direction -grad / |grad|, zero where |grad| is ~0
     norm = np.abs(grad)
     tiny = np.float32(1e-12)
@@ -230,4 +275,4 @@ def evaluate(
     if free is not None:
         scale[free] = 0.0
     direction = np.multiply(grad, scale, out=grad)
-    return Evaluation(det=det, cost=cost, direction=as_vectors(direction), free=free)
+    return Evaluation(det=det, cost=cost, direction=direction, free=free)

@@ -64,8 +64,13 @@ class Decomposition:
 
 
 def decompose(det: np.ndarray, positions: np.ndarray, near_zero: float) -> Decomposition:
-    """Freeze the sign classes and the data the crossing points are computed from."""
-    return Decomposition(sign_classes(det, near_zero), det.copy(), positions.copy())
+    """Freeze the sign classes and the data the crossing points are computed from.
+
+    ``det`` and ``positions`` are referenced, not copied: the optimizer makes new
+    arrays every iteration and never writes into old ones, so a reference is
+    as frozen as a copy and costs no memory.
+    """
+    return Decomposition(sign_classes(det, near_zero), det, positions)
 
 
 def crossing_fraction(det_k: np.ndarray, det_n: np.ndarray) -> np.ndarray:

@@ -17,7 +17,16 @@ import cv2
 import numpy as np
 
 from .config import OptimizeConfig, StopConfig
-from .jacobian import Evaluation, NodeFeatures, ReferenceFields, as_complex, as_vectors, evaluate
+from .jacobian import (
+    Evaluation,
+    NodeFeatures,
+    ReferenceFields,
+    as_complex,
+    as_vectors,
+    evaluate,
+    evaluate_rows,
+    row_bands,
+)
 from .nullset import (
     OFFSETS,
     Decomposition,
@@ -61,30 +70,37 @@ def gradient_step(
     ``lengths`` (H, W) gives each node its own ``h`` (adaptive steps); default
     ``config.step`` for all.
     """
-    h = np.float32(config.step) if lengths is None else lengths[..., None]
-    half = h / np.float32(2.0)
-
-    def direction_at(direction: np.ndarray, length) -> np.ndarray:
-        probe = direction * length
-        probe += positions
-        return evaluate(fields, nodes, probe, config, direction_only=True).direction
-
-    k1 = current.direction
-    k2 = direction_at(k1, half)
-    k3 = direction_at(k2, half)
-    k4 = direction_at(k3, h)
-    # (k1 + 2 k2 + 2 k3 + k4) / 6, accumulated in place
-    rk4 = np.add(k2, k3, out=k2)
-    rk4 *= np.float32(2.0)
-    rk4 += k1
-    rk4 += k4
+    shape = positions.shape[:2]
+    positions = np.ascontiguousarray(positions, dtype=np.float32)
     weight = damping_weight(current.cost, config.damping)
     if current.free is not None:
         weight[current.free] = 0.0
     weight *= np.float32(1.0 / 6.0)
-    rk4 *= weight[..., None]
-    rk4 *= h
-    return rk4
+    step = np.empty((*shape, 2), dtype=np.float32)
+    # RK4 of one node needs only that node's data: run it band by band, so that the
+    # stages' temporaries stay in cache and never exist for the whole mesh at once
+    for rows in row_bands(shape):
+        h = np.float32(config.step) if lengths is None else lengths[rows]
+        start = as_complex(positions[rows])
+        k1 = as_complex(np.ascontiguousarray(current.direction[rows]))
+        stage = (fields, nodes, rows, start, config)
+        k2 = _stage_direction(*stage, k1, h / np.float32(2.0))
+        k3 = _stage_direction(*stage, k2, h / np.float32(2.0))
+        rk4 = np.add(k2, k3, out=k2)  # (k1 + 2 k2 + 2 k3 + k4) / 6, in place
+        rk4 *= np.float32(2.0)
+        rk4 += k1
+        rk4 += _stage_direction(*stage, k3, h)
+        rk4 *= weight[rows] * h
+        step[rows] = as_vectors(rk4)
+    return step
+
+
+def _stage_direction(fields, nodes, rows, start, config, direction, length) -> np.ndarray:
+    """Unit direction (complex) of the nodes of ``rows`` at ``start + length * direction``."""
+    probe = direction * length
+    probe += start
+    return evaluate_rows(fields, nodes, rows, as_vectors(probe), config,
+                         direction_only=True).direction
 
 
 #: Adaptive steps: shrink a node's h by this when its step reverses, grow it while it does not.
@@ -137,12 +153,16 @@ def _distance_weights(pad_pos: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
     pos = _view(pad_pos, 0, 0)
     weights = {}
     for (dy, dx), back in zip(OFFSETS[:4], OFFSETS[4:], strict=True):
-        gap = np.abs(_view(pad_pos, dy, dx) - pos)
-        forward = np.divide(np.float32(1.0), np.maximum(gap, np.float32(DIST_EPS), out=gap),
-                            out=gap)
+        # computed into the interior of a zero-padded buffer, so that the opposite
+        # direction is a shifted view of it: node k's weight to k - (dy, dx) is
+        # that node's forward weight, and zero (the padding) outside the mesh
+        padded = np.zeros(pad_pos.shape, np.float32)
+        forward = _view(padded, 0, 0)
+        np.abs(_view(pad_pos, dy, dx) - pos, out=forward)
+        np.maximum(forward, np.float32(DIST_EPS), out=forward)
+        np.divide(np.float32(1.0), forward, out=forward)
         weights[dy, dx] = _clear_border(forward, dy, dx)
-        # node k's weight to k - (dy, dx) is that node's forward weight (zero-padded)
-        weights[back] = _view(np.pad(forward, 1), *back)
+        weights[back] = _view(padded, *back)
     return weights
 
 
@@ -396,17 +416,31 @@ def node_velocity(
     classes = decomposition.classes if decomposition is not None else None
     velocity = smooth_field(velocity, reg.fluid_sigma, classes)
     if reg.elastic_sigma > 0:
-        grid = identity_positions(positions.shape[:2]) if grid is None else grid
         velocity += positions
-        velocity -= grid  # the displacement the step leads to, smoothed
+        _shift_by_grid(velocity, -1, grid)  # the displacement the step leads to, smoothed
         target = smooth_field(velocity, reg.elastic_sigma, classes)
-        target += grid
+        _shift_by_grid(target, 1, grid)
     else:
         target = np.add(velocity, positions, out=velocity)
     velocity = np.subtract(_clip_inside(target), positions, out=target)
     if config.fold_guard:
         velocity = fold_guard(positions, velocity)
     return velocity
+
+
+def _shift_by_grid(vectors: np.ndarray, sign: int, grid: np.ndarray | None) -> np.ndarray:
+    """Add (``sign`` 1) or subtract (-1) the undeformed node positions, in place.
+
+    Without ``grid`` the identity positions are broadcast from two ranges, so no
+    ``(H, W, 2)`` identity mesh is held.
+    """
+    if grid is not None:
+        vectors += sign * grid
+        return vectors
+    h, w = vectors.shape[:2]
+    vectors[..., 0] += sign * np.arange(w, dtype=np.float32)
+    vectors[..., 1] += sign * np.arange(h, dtype=np.float32)[:, None]
+    return vectors
 
 
 def _clip_inside(target: np.ndarray) -> np.ndarray:
@@ -544,7 +578,6 @@ def run_cycle(
     """
     import time
 
-    grid = identity_positions(positions.shape[:2])
     positions = positions.astype(np.float32, copy=True)
     current = evaluate(fields, nodes, positions, config)
     decomposition = decompose(current.det, positions, config.near_zero)
@@ -553,7 +586,7 @@ def run_cycle(
     records = [_record(0, current, 0.0, decomposition.classes, count_regions)]
     snapshots = [(0, positions.copy())] if snapshot_every else []
     rule = SadOscillation(stop, records[0].cost)
-    det_initial = current.det.copy()
+    det_initial = current.det  # evaluations are new arrays: a reference stays frozen
     started = time.perf_counter()
     iteration = 0
     reason = "max-iterations"
@@ -571,7 +604,7 @@ def run_cycle(
                 lengths = adapt_lengths(lengths, step, previous, config.step)
             previous = step
         velocity = node_velocity(fields, nodes, positions, current, config,
-                                 decomposition if local else None, grid, step)
+                                 decomposition if local else None, step=step)
         positions = positions + velocity
         current = evaluate(fields, nodes, positions, config)
         mean_step = float(np.mean(np.abs(as_complex(velocity)), dtype=np.float64))
