@@ -165,7 +165,7 @@ def as_vectors(values: np.ndarray) -> np.ndarray:
 
 #: Nodes per band of the banded evaluation: a band's temporaries (about 100 bytes
 #: per node) then stay in the core's cache instead of streaming through memory.
-BAND_NODES = 1 << 14
+BAND_NODES = 1 << 15
 
 
 def row_bands(shape: tuple[int, int]) -> list[slice]:

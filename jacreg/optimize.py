@@ -130,40 +130,22 @@ def _view(padded: np.ndarray, dy: int, dx: int) -> np.ndarray:
     return padded[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
 
 
-def _clear_border(weight: np.ndarray, dy: int, dx: int) -> np.ndarray:
-    """Zero the weights of nodes whose (dy, dx) neighbour lies outside the mesh."""
-    if dy == 1:
+def _clear_border(weight: np.ndarray, dy: int, dx: int, top: bool = True,
+                  bottom: bool = True) -> np.ndarray:
+    """Zero the weights of nodes whose (dy, dx) neighbour lies outside the mesh.
+
+    ``weight`` covers whole mesh rows; ``top`` / ``bottom`` say whether its first
+    / last row is the mesh's (a band in the middle has neighbours above and below).
+    """
+    if dy == 1 and bottom:
         weight[-1, :] = 0
-    elif dy == -1:
+    elif dy == -1 and top:
         weight[0, :] = 0
     if dx == 1:
         weight[:, -1] = 0
     elif dx == -1:
         weight[:, 0] = 0
     return weight
-
-
-def _distance_weights(pad_pos: np.ndarray) -> dict[tuple[int, int], np.ndarray]:
-    """``1 / max(|p_n - p_k|, eps)`` of every node to each of its 8 neighbours (0 outside).
-
-    The weight of a connection is the same from both ends, so it is computed
-    once per connection (the forward half of the 8-neighbourhood) and read
-    back, shifted, for the opposite direction.
-    """
-    pos = _view(pad_pos, 0, 0)
-    weights = {}
-    for (dy, dx), back in zip(OFFSETS[:4], OFFSETS[4:], strict=True):
-        # computed into the interior of a zero-padded buffer, so that the opposite
-        # direction is a shifted view of it: node k's weight to k - (dy, dx) is
-        # that node's forward weight, and zero (the padding) outside the mesh
-        padded = np.zeros(pad_pos.shape, np.float32)
-        forward = _view(padded, 0, 0)
-        np.abs(_view(pad_pos, dy, dx) - pos, out=forward)
-        np.maximum(forward, np.float32(DIST_EPS), out=forward)
-        np.divide(np.float32(1.0), forward, out=forward)
-        weights[dy, dx] = _clear_border(forward, dy, dx)
-        weights[back] = _view(padded, *back)
-    return weights
 
 
 def neighbour_term(
@@ -193,51 +175,75 @@ def neighbour_term(
         carried = pos - as_complex(identity_positions(shape))
     else:
         carried = as_complex(np.ascontiguousarray(step, dtype=np.float32))
-    pad_carried = _pad(carried)
-    distance = _distance_weights(_pad(pos)) if not spring and reg.distance else None
-    pad_info = None
+    padded = {"pos": _pad(pos), "carried": _pad(carried)}
     if not spring and reg.information:
         floor = np.float32(max(config.damping, 1e-12))
         info = nodes.grad_norm / np.maximum(current.cost, floor)
         if current.free is not None:
             info[current.free] = 0
-        pad_info = _pad(info.astype(np.float32, copy=False))
+        padded["info"] = _pad(info.astype(np.float32, copy=False))
     if decomposition is not None:
-        classes = decomposition.classes
-        pad_classes = _pad(classes)
-        frozen = decomposition.positions
-        pad_frozen = _pad(as_complex(np.ascontiguousarray(frozen, dtype=np.float32)))
-        pad_det = _pad(decomposition.det)
-    numerator = np.zeros(shape, np.complex64)
-    denominator = np.zeros(shape, np.float32)
-    for dy, dx in OFFSETS:
-        if spring:
-            weight = _clear_border(np.ones(shape, np.float32), dy, dx)
-        elif distance is not None:
-            weight = distance[dy, dx].copy() if pad_info is None else (
-                distance[dy, dx] + _view(pad_info, dy, dx))
-        else:
-            weight = np.zeros(shape, np.float32)
-            weight += _view(pad_info, dy, dx)
-        _clear_border(weight, dy, dx)
-        if decomposition is not None:
-            neighbour = _view(pad_classes, dy, dx)
-            boundary = _boundary_weight(
-                classes, neighbour, decomposition.det, _view(pad_det, dy, dx),
-                _view(pad_frozen, 0, 0), _view(pad_frozen, dy, dx), pos,
-            )
-            weight[classes != neighbour] = 0
-            if not spring:
-                denominator += _clear_border(boundary, dy, dx)
-        numerator += weight * _view(pad_carried, dy, dx)
-        denominator += weight
-    mean = np.divide(numerator, denominator, out=np.zeros_like(numerator),
-                     where=denominator > 0)
+        padded["classes"] = _pad(decomposition.classes)
+        padded["frozen"] = _pad(as_complex(
+            np.ascontiguousarray(decomposition.positions, dtype=np.float32)))
+        padded["det"] = _pad(decomposition.det)
+    mean = np.empty(shape, np.complex64)
+    # band by band, each band with its padded rows (one halo row above and below),
+    # so that the per-direction temporaries stay in cache
+    for rows in row_bands(shape):
+        block = slice(rows.start, rows.stop + 2)
+        mean[rows] = _neighbour_mean(
+            {name: array[block] for name, array in padded.items()}, reg,
+            top=rows.start == 0, bottom=rows.stop == shape[0])
     if spring:
         mean -= carried
         mean *= np.float32(reg.spring_stiffness)
-        mean[denominator <= 0] = 0
     return as_vectors(mean)
+
+
+def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool) -> np.ndarray:
+    """The weighted neighbour mean of ``carried`` for one band of rows (complex).
+
+    ``padded`` holds the band's arrays with one row and column of neighbours on
+    each side (``_view`` reads the neighbour at an offset). Spring mode: plain
+    mean (0 where a node has no coupled neighbour, so that its pull is zero).
+    """
+    spring = reg.kind == "spring"
+    pos = _view(padded["pos"], 0, 0)
+    carried = padded["carried"]
+    local = "classes" in padded
+    if local:
+        classes = _view(padded["classes"], 0, 0)
+        det = _view(padded["det"], 0, 0)
+        frozen = _view(padded["frozen"], 0, 0)
+    numerator = np.zeros(pos.shape, np.complex64)
+    denominator = np.zeros(pos.shape, np.float32)
+    for dy, dx in OFFSETS:
+        if spring:
+            weight = np.ones(pos.shape, np.float32)
+        else:
+            weight = np.zeros(pos.shape, np.float32)
+            if reg.distance:
+                gap = np.abs(_view(padded["pos"], dy, dx) - pos)
+                weight += np.divide(np.float32(1.0), np.maximum(gap, np.float32(DIST_EPS),
+                                                                out=gap), out=gap)
+            if "info" in padded:
+                weight += _view(padded["info"], dy, dx)
+        _clear_border(weight, dy, dx, top, bottom)
+        if local:
+            neighbour = _view(padded["classes"], dy, dx)
+            boundary = _boundary_weight(classes, neighbour, det, _view(padded["det"], dy, dx),
+                                        frozen, _view(padded["frozen"], dy, dx), pos)
+            weight[classes != neighbour] = 0
+            if not spring:
+                denominator += _clear_border(boundary, dy, dx, top, bottom)
+        numerator += weight * _view(carried, dy, dx)
+        denominator += weight
+    if spring:  # no coupled neighbour: the node's own displacement, so that the pull is 0
+        numerator[denominator <= 0] = _view(carried, 0, 0)[denominator <= 0]
+        denominator[denominator <= 0] = 1
+    return np.divide(numerator, denominator, out=np.zeros_like(numerator),
+                     where=denominator > 0)
 
 
 def _boundary_weight(classes, neighbour, det_k, det_n, frozen_k, frozen_n, pos) -> np.ndarray:
@@ -308,11 +314,16 @@ def triangle_areas(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     (a, b, c) and (a, c, e). Both are positive for the undeformed mesh.
     """
     z = as_complex(np.ascontiguousarray(positions, dtype=np.float32))
-    corner = z[:-1, :-1]
-    # edge vectors from corner a as complex numbers; cross(u, v) = Im(conj(u) v)
-    ab, ac, ae = z[:-1, 1:] - corner, z[1:, 1:] - corner, z[1:, :-1] - corner
-    upper = np.multiply(np.conjugate(ab, out=ab), ac, out=ab).imag
-    lower = np.multiply(np.conjugate(ac, out=ac), ae, out=ac).imag
+    h, w = z.shape
+    upper = np.empty((max(h - 1, 0), max(w - 1, 0)), np.float32)
+    lower = np.empty_like(upper)
+    for rows in row_bands((h - 1, w)):  # bands of cells keep the temporaries in cache
+        block = z[rows.start : rows.stop + 1]
+        corner = block[:-1, :-1]
+        # edge vectors from corner a as complex numbers; cross(u, v) = Im(conj(u) v)
+        ab, ac, ae = block[:-1, 1:] - corner, block[1:, 1:] - corner, block[1:, :-1] - corner
+        upper[rows] = np.multiply(np.conjugate(ab, out=ab), ac, out=ab).imag
+        lower[rows] = np.multiply(np.conjugate(ac, out=ac), ae, out=ac).imag
     return upper, lower
 
 

@@ -154,3 +154,36 @@ def test_spilled_arrays_equal_their_source_and_small_ones_stay(monkeypatch):
     mapped = spilled(small)
     assert mapped is not small and not mapped.flags.writeable
     np.testing.assert_array_equal(mapped, small)
+
+
+@pytest.mark.parametrize("kind", ["neighbour-average", "spring"])
+@pytest.mark.parametrize("local", [False, True])
+def test_row_bands_do_not_change_any_result(monkeypatch, kind, local):
+    """Bands of one or two rows give the same steps as a single band over the mesh."""
+    import jacreg.jacobian as jacobian
+    from jacreg.nullset import decompose
+    from jacreg.optimize import gradient_step, node_velocity
+
+    ref, mat = _smooth_images((23, 17), seed=2)
+    config = OptimizeConfig.model_validate({
+        "objective": "determinant" if local else "ngf",
+        "regularization": {"kind": kind, "elastic_sigma": 1.0}})
+    fields, nodes = reference_fields(ref, config), node_features(mat, config)
+    rng = np.random.default_rng(4)
+    positions = identity_positions(ref.shape) + rng.normal(0, 0.3, (*ref.shape, 2)).astype(
+        np.float32)
+
+    def everything():
+        current = evaluate(fields, nodes, positions, config)
+        decomposition = decompose(current.det, positions, 1e-9) if local else None
+        step = gradient_step(fields, nodes, positions, current, config)
+        term = neighbour_term(step, positions, current, nodes, config, decomposition)
+        velocity = node_velocity(fields, nodes, positions, current, config, decomposition,
+                                 step=step)
+        return current.direction, current.cost, step, term, velocity
+
+    whole = everything()
+    for band_nodes in (17, 40):  # one row, two rows per band
+        monkeypatch.setattr(jacobian, "BAND_NODES", band_nodes)
+        for banded, single in zip(everything(), whole, strict=True):
+            np.testing.assert_allclose(banded, single, rtol=1e-6, atol=1e-7)
