@@ -1,7 +1,13 @@
 """One optimization cycle at a fixed blur count (METHOD sections 3 and 5).
 
 All functions work on whole ``(H, W)`` / ``(H, W, 2)`` arrays: there is no
-Python loop over nodes, only over the eight neighbour directions.
+Python loop over nodes, only over the eight neighbour directions and over
+bands of rows (:func:`jacreg.jacobian.row_bands`). The step is bound by memory
+bandwidth, not arithmetic, so the stages that make many temporaries (the RK4
+stages, the neighbour term, the triangle areas) run band by band, each band's
+temporaries small enough to stay in the core's cache, and 2-vectors are
+complex numbers ``x + iy`` so that a vector operation is one pass over
+contiguous memory.
 
     p_k(t+1) = p_k(t) + v_k(t)
     v_k(t)   = g_k(t) + lambda * r_k(t)
