@@ -11,8 +11,9 @@ and the normalised-gradient-field cost ``1 - cos_eps^2``.
 
 Gradients are central differences (``numpy.gradient``) in per-pixel units; the
 derivatives of the reference's gradient field are central differences of it.
-Interpolation is ``cv2.remap`` (bilinear, border replicated), which quantises
-sub-pixel weights to 1/32 px.
+Interpolation is ``cv2.remap`` (bilinear, border replicated) of four-channel
+stacks: for 1, 3 and 4 channels OpenCV interpolates float maps in floating point
+(for 2 or 6 channels it would round the sub-pixel weights to 1/32 px).
 """
 
 from __future__ import annotations
@@ -155,6 +156,10 @@ def sample(fields: np.ndarray, positions: np.ndarray) -> np.ndarray:
 
 def as_complex(vectors: np.ndarray) -> np.ndarray:
     """View ``(H, W, 2)`` float32 (x, y) as ``(H, W)`` complex64 ``x + iy`` (no copy)."""
+    if vectors.dtype != np.float32 or vectors.shape[-1:] != (2,):
+        # a view reinterprets bytes: any other dtype or layout would give garbage
+        raise TypeError(f"expected (..., 2) float32 vectors, got {vectors.dtype} "
+                        f"{vectors.shape}")
     return vectors.view(np.complex64)[..., 0]
 
 

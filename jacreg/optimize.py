@@ -88,7 +88,7 @@ def gradient_step(
     for rows in row_bands(shape):
         h = np.float32(config.step) if lengths is None else lengths[rows]
         start = as_complex(positions[rows])
-        k1 = as_complex(np.ascontiguousarray(current.direction[rows]))
+        k1 = as_complex(np.ascontiguousarray(current.direction[rows], dtype=np.float32))
         stage = (fields, nodes, rows, start, config)
         k2 = _stage_direction(*stage, k1, h / np.float32(2.0))
         k3 = _stage_direction(*stage, k2, h / np.float32(2.0))
@@ -281,8 +281,6 @@ def smooth_field(vectors: np.ndarray, sigma: float,
     With ``classes`` (the local modes) each sign class is smoothed on its own by
     normalised convolution, ``G * (v m_c) / G * m_c`` for the mask ``m_c`` of
     class ``c``, so no node is moved by nodes on the other side of the nullset.
-    The masks sum to one and the filter is linear, so the positive class's two
-    blurs are the whole field's minus the others'.
     """
     if sigma <= 0:
         return vectors
@@ -293,23 +291,18 @@ def smooth_field(vectors: np.ndarray, sigma: float,
 
     if classes is None:
         return blur(vectors)
-    rest_total = blur(vectors)
-    rest_weight = np.ones(classes.shape, np.float32)
     out = np.zeros_like(vectors)
-    for value in (-1, 0):
+    for value in (-1, 0, 1):
         mask = (classes == value).astype(np.float32)
         if not mask.any():
             continue
+        # each class blurred on its own: deriving one class from the others' totals
+        # would cancel most float32 digits at nodes where the class is thin
         weight = blur(mask)
         total = blur(vectors * mask[..., None])
-        rest_total -= total
-        rest_weight -= weight
         # m_c * total / weight, where the node is in class c (weight >= the kernel's centre)
         mask /= np.maximum(weight, np.float32(1e-12))
         out += total * mask[..., None]
-    mask = (classes == 1).astype(np.float32)
-    mask /= np.maximum(rest_weight, np.float32(1e-12))
-    out += rest_total * mask[..., None]
     return out
 
 

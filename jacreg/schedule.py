@@ -162,15 +162,21 @@ def spilled(array: np.ndarray) -> np.ndarray:
 
     A long schedule keeps every cycle's end positions (for ``nodes.npz``); at
     8 bytes per node and cycle they would dominate the memory of a large run.
-    On disk they cost no resident memory until read. Small arrays stay as they are.
+    On disk they cost no resident memory until read. Small arrays stay as they
+    are, and so does any array when the temporary directory cannot take it.
     """
     if array.nbytes < SPILL_BYTES:
         return array
-    handle, name = tempfile.mkstemp(prefix="jacreg-cycle-", suffix=".npy")
+    try:
+        handle, name = tempfile.mkstemp(prefix="jacreg-cycle-", suffix=".npy")
+    except OSError:
+        return array  # no usable temporary directory: keep it in memory
     try:
         with os.fdopen(handle, "wb") as stream:
             np.save(stream, array)
         mapped = np.load(name, mmap_mode="r")
+    except OSError:  # disk full or the like: memory is the fallback, the run goes on
+        mapped = array
     finally:
         try:
             os.unlink(name)  # POSIX keeps the mapping; elsewhere the file may stay

@@ -187,3 +187,47 @@ def test_row_bands_do_not_change_any_result(monkeypatch, kind, local):
         monkeypatch.setattr(jacobian, "BAND_NODES", band_nodes)
         for banded, single in zip(everything(), whole, strict=True):
             np.testing.assert_allclose(banded, single, rtol=1e-6, atol=1e-7)
+
+
+def test_spilling_falls_back_to_memory_without_a_usable_temporary_directory(
+        monkeypatch, tmp_path):
+    import tempfile
+
+    import jacreg.schedule as schedule
+
+    monkeypatch.setattr(schedule, "SPILL_BYTES", 0)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "missing"))
+    array = np.ones((3, 4, 2), np.float32)
+    assert spilled(array) is array
+
+
+def test_complex_views_refuse_what_they_would_misread():
+    from jacreg.jacobian import as_complex
+
+    with pytest.raises(TypeError, match="float32"):
+        as_complex(np.zeros((3, 4, 2)))
+    with pytest.raises(TypeError):
+        as_complex(np.zeros((3, 4, 3), np.float32))
+
+
+def test_class_smoothing_is_accurate_at_thin_classes():
+    """Each class is blurred on its own, so isolated nodes keep float32 accuracy."""
+    import cv2
+
+    from jacreg.optimize import smooth_field
+
+    rng = np.random.default_rng(11)
+    classes = np.full((120, 120), -1, np.int8)
+    classes[rng.random(classes.shape) < 0.3] = 0
+    classes[rng.random(classes.shape) < 0.002] = 1
+    vectors = (20 + rng.normal(0, 1, (*classes.shape, 2))).astype(np.float32)
+    sigma = 6.2
+    smoothed = smooth_field(vectors, sigma, classes)
+    expected = np.empty(vectors.shape)
+    for value in (-1, 0, 1):
+        mask = (classes == value).astype(np.float64)
+        blur = lambda a: cv2.GaussianBlur(a, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)  # noqa: E731
+        inside = classes == value
+        total = blur(vectors.astype(np.float64) * mask[..., None])
+        expected[inside] = total[inside] / blur(mask)[inside][:, None]
+    assert np.abs(smoothed - expected)[classes == 1].max() < 1e-4
