@@ -222,19 +222,18 @@ def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool)
         classes = _view(padded["classes"], 0, 0)
         det = _view(padded["det"], 0, 0)
         frozen = _view(padded["frozen"], 0, 0)
+    distance = _band_distance_weights(padded["pos"], top, bottom) if (
+        reg.distance and not spring) else None
     numerator = np.zeros(pos.shape, np.complex64)
     denominator = np.zeros(pos.shape, np.float32)
     for dy, dx in OFFSETS:
         if spring:
             weight = np.ones(pos.shape, np.float32)
+        elif distance is not None:
+            weight = (distance[dy, dx] + _view(padded["info"], dy, dx) if "info" in padded
+                      else distance[dy, dx].copy())
         else:
-            weight = np.zeros(pos.shape, np.float32)
-            if reg.distance:
-                gap = np.abs(_view(padded["pos"], dy, dx) - pos)
-                weight += np.divide(np.float32(1.0), np.maximum(gap, np.float32(DIST_EPS),
-                                                                out=gap), out=gap)
-            if "info" in padded:
-                weight += _view(padded["info"], dy, dx)
+            weight = _view(padded["info"], dy, dx).copy()
         _clear_border(weight, dy, dx, top, bottom)
         if local:
             neighbour = _view(padded["classes"], dy, dx)
@@ -250,6 +249,39 @@ def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool)
         denominator[denominator <= 0] = 1
     return np.divide(numerator, denominator, out=np.zeros_like(numerator),
                      where=denominator > 0)
+
+
+def _band_distance_weights(pad_pos: np.ndarray, top: bool,
+                           bottom: bool) -> dict[tuple[int, int], np.ndarray]:
+    """``1 / max(|p_n - p_k|, eps)`` of a band's nodes to each of their 8 neighbours.
+
+    ``pad_pos`` is the band with one halo row (or the padding) above and below.
+    A connection's weight is the same from both ends, so it is computed once,
+    for the forward half of the neighbourhood, for the band's rows and the halo
+    row above; the opposite direction reads it back, shifted by one node, from
+    a buffer whose zero margin stands for the neighbours outside the mesh.
+    Weights to nodes outside the mesh are 0 (the border is cleared by the caller).
+    """
+    rows, width = pad_pos.shape[0] - 2, pad_pos.shape[1] - 2
+    # forward weights of block rows 0 .. rows (the halo row above, then the band)
+    origin = pad_pos[0 : rows + 1, 1 : width + 1]
+    weights = {}
+    for (dy, dx), back in zip(OFFSETS[:4], OFFSETS[4:], strict=True):
+        buffer = np.zeros((rows + 1, width + 2), np.float32)  # zero margin left and right
+        forward = buffer[:, 1 : width + 1]
+        np.abs(pad_pos[dy : dy + rows + 1, 1 + dx : 1 + dx + width] - origin, out=forward)
+        np.maximum(forward, np.float32(DIST_EPS), out=forward)
+        np.divide(np.float32(1.0), forward, out=forward)
+        if dx:  # no neighbour beyond the left / right edge
+            forward[:, -1 if dx == 1 else 0] = 0
+        if top:  # the row above the mesh holds no nodes
+            forward[0] = 0
+        if bottom and dy == 1:  # nor does the row below it
+            forward[-1] = 0
+        weights[dy, dx] = forward[1:]
+        # node k's weight to k - (dy, dx) is that node's forward weight
+        weights[back] = buffer[1 - dy : 1 - dy + rows, 1 - dx : 1 - dx + width]
+    return weights
 
 
 def _boundary_weight(classes, neighbour, det_k, det_n, frozen_k, frozen_n, pos) -> np.ndarray:
