@@ -369,11 +369,35 @@ def _nodes_of(upper: np.ndarray, lower: np.ndarray, shape: tuple[int, int]) -> n
     return nodes
 
 
-def _cell_areas(z: np.ndarray, cells: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Signed areas (x2) of both triangles of the given cells (flat indices into the node grid)."""
-    corner = z[cells]
-    ab, ac, ae = z[cells + 1] - corner, z[cells + width + 1] - corner, z[cells + width] - corner
+def _cell_areas(start: np.ndarray, step: np.ndarray, cells: np.ndarray,
+                width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Signed areas (x2) of both triangles of the given cells after the step.
+
+    ``start`` and ``step`` are flat complex node arrays; ``cells`` flat indices of
+    the cells' top-left nodes. Only the cells' corners are read, so a round of
+    the fold guard costs in proportion to the cells it checks.
+    """
+    def moved(nodes: np.ndarray) -> np.ndarray:
+        return start[nodes] + step[nodes]
+
+    corner = moved(cells)
+    ab = moved(cells + 1) - corner
+    ac = moved(cells + width + 1) - corner
+    ae = moved(cells + width) - corner
     return (np.conjugate(ab) * ac).imag, (np.conjugate(ac) * ae).imag
+
+
+def _distinct(parts: list[np.ndarray], scratch: np.ndarray) -> np.ndarray:
+    """Sorted distinct flat indices of ``parts``, by marking them in ``scratch``.
+
+    A linear scan of a boolean array is cheaper here than sorting or hashing the
+    indices; ``scratch`` is left all False again.
+    """
+    for part in parts:
+        scratch[part] = True
+    found = np.flatnonzero(scratch)
+    scratch[found] = False
+    return found
 
 
 def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
@@ -401,6 +425,7 @@ def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     ok_up.reshape(shape)[:-1, :-1] = ok_upper
     ok_low.reshape(shape)[:-1, :-1] = ok_lower
     nodes = np.flatnonzero(offenders)
+    scratch = np.zeros(h * w, bool)  # marks for de-duplicating index sets, kept all False
     attempt = 0
     while nodes.size:
         step[nodes] *= np.float32(0.5) if attempt < FOLD_HALVINGS else np.float32(0.0)
@@ -412,13 +437,13 @@ def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
             valid = ((row + d_row >= 0) & (row + d_row < h - 1)
                      & (col + d_col >= 0) & (col + d_col < w - 1))
             cells.append(nodes[valid] + d_row * w + d_col)
-        cells = np.unique(np.concatenate(cells))
-        up, low = _cell_areas(start + step, cells, w)
+        cells = _distinct(cells, scratch)
+        up, low = _cell_areas(start, step, cells, w)
         flip_up = ok_up[cells] & (up <= 0)
         flip_low = ok_low[cells] & (low <= 0)
         either = cells[flip_up | flip_low]
-        nodes = np.unique(np.concatenate([either, either + w + 1, cells[flip_up] + 1,
-                                          cells[flip_low] + w]))
+        nodes = _distinct([either, either + w + 1, cells[flip_up] + 1, cells[flip_low] + w],
+                          scratch)
     return as_vectors(step.reshape(shape))
 
 
