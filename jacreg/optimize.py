@@ -222,6 +222,7 @@ def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool)
         classes = _view(padded["classes"], 0, 0)
         det = _view(padded["det"], 0, 0)
         frozen = _view(padded["frozen"], 0, 0)
+        signed = classes != 0
     distance = _band_distance_weights(padded["pos"], top, bottom) if (
         reg.distance and not spring) else None
     numerator = np.zeros(pos.shape, np.complex64)
@@ -237,11 +238,14 @@ def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool)
         _clear_border(weight, dy, dx, top, bottom)
         if local:
             neighbour = _view(padded["classes"], dy, dx)
-            boundary = _boundary_weight(classes, neighbour, det, _view(padded["det"], dy, dx),
-                                        frozen, _view(padded["frozen"], dy, dx), pos)
-            weight[classes != neighbour] = 0
+            differs = classes != neighbour
+            np.copyto(weight, np.float32(0.0), where=differs)
             if not spring:
-                denominator += _clear_border(boundary, dy, dx, top, bottom)
+                # a signed node and a neighbour of another class: the boundary node between
+                where = _inside_mesh(np.nonzero(differs & signed), dy, dx, pos.shape, top, bottom)
+                denominator[where] += _boundary_weight(
+                    where, neighbour, det, _view(padded["det"], dy, dx), frozen,
+                    _view(padded["frozen"], dy, dx), pos)
         numerator += weight * _view(carried, dy, dx)
         denominator += weight
     if spring:  # no coupled neighbour: the node's own displacement, so that the pull is 0
@@ -284,26 +288,37 @@ def _band_distance_weights(pad_pos: np.ndarray, top: bool,
     return weights
 
 
-def _boundary_weight(classes, neighbour, det_k, det_n, frozen_k, frozen_n, pos) -> np.ndarray:
-    """Distance weight of the boundary node between each node and one neighbour.
+def _inside_mesh(where: tuple[np.ndarray, np.ndarray], dy: int, dx: int,
+                 shape: tuple[int, int], top: bool, bottom: bool):
+    """The nodes of ``where`` (a band's row and column indices) whose (dy, dx) neighbour exists."""
+    rows, cols = where
+    keep = np.ones(rows.shape, bool)
+    if dy == -1 and top:
+        keep &= rows > 0
+    elif dy == 1 and bottom:
+        keep &= rows < shape[0] - 1
+    if dx == -1:
+        keep &= cols > 0
+    elif dx == 1:
+        keep &= cols < shape[1] - 1
+    return rows[keep], cols[keep]
 
-    Opposite signs: the node sits at the linear zero crossing of the frozen
-    determinants between the frozen positions. A signed node next to a
-    near-zero one: the boundary is the near-zero node. Elsewhere 0. Only the
-    few nodes next to the nullset are computed.
+
+def _boundary_weight(where, neighbour, det_k, det_n, frozen_k, frozen_n, pos) -> np.ndarray:
+    """Distance weights of the boundary nodes between the nodes ``where`` and one neighbour.
+
+    ``where`` are signed nodes whose neighbour has another class. Opposite signs:
+    the boundary sits at the linear zero crossing of the frozen determinants
+    between the frozen positions. Next to a near-zero neighbour: the boundary
+    is that neighbour. Only these few nodes next to the nullset are computed.
     """
-    crossed = np.multiply(classes, neighbour, dtype=np.int8) < 0
-    edge_of_zero = (neighbour == 0) & (classes != 0)
-    weight = np.zeros(classes.shape, np.float32)
-    where = np.nonzero(crossed | edge_of_zero)
     if where[0].size == 0:
-        return weight
+        return np.zeros(0, np.float32)
     t = crossing_fraction(det_k[where], det_n[where]).astype(np.float32)
-    t[edge_of_zero[where]] = 1.0
+    t[neighbour[where] == 0] = 1.0
     at_k = frozen_k[where]
     boundary = at_k + t * (frozen_n[where] - at_k)
-    weight[where] = 1.0 / np.maximum(np.abs(boundary - pos[where]), np.float32(DIST_EPS))
-    return weight
+    return 1.0 / np.maximum(np.abs(boundary - pos[where]), np.float32(DIST_EPS))
 
 
 def smooth_field(vectors: np.ndarray, sigma: float,
@@ -323,7 +338,8 @@ def smooth_field(vectors: np.ndarray, sigma: float,
 
     if classes is None:
         return blur(vectors)
-    out = np.zeros_like(vectors)
+    field = as_complex(np.ascontiguousarray(vectors, dtype=np.float32))
+    out = np.zeros_like(field)
     for value in (-1, 0, 1):
         mask = (classes == value).astype(np.float32)
         if not mask.any():
@@ -331,11 +347,11 @@ def smooth_field(vectors: np.ndarray, sigma: float,
         # each class blurred on its own: deriving one class from the others' totals
         # would cancel most float32 digits at nodes where the class is thin
         weight = blur(mask)
-        total = blur(vectors * mask[..., None])
+        total = as_complex(blur(as_vectors(field * mask)))
         # m_c * total / weight, where the node is in class c (weight >= the kernel's centre)
-        mask /= np.maximum(weight, np.float32(1e-12))
-        out += total * mask[..., None]
-    return out
+        mask /= np.maximum(weight, np.float32(1e-12), out=weight)
+        out += total * mask
+    return as_vectors(out)
 
 
 def triangle_areas(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
