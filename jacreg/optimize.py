@@ -233,8 +233,10 @@ def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool)
         elif distance is not None:
             weight = (distance[dy, dx] + _view(padded["info"], dy, dx) if "info" in padded
                       else distance[dy, dx].copy())
-        else:
+        elif "info" in padded:
             weight = _view(padded["info"], dy, dx).copy()
+        else:  # both weights switched off: only boundary nodes (local modes) remain
+            weight = np.zeros(pos.shape, np.float32)
         _clear_border(weight, dy, dx, top, bottom)
         if local:
             neighbour = _view(padded["classes"], dy, dx)

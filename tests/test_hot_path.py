@@ -231,3 +231,14 @@ def test_class_smoothing_is_accurate_at_thin_classes():
         total = blur(vectors.astype(np.float64) * mask[..., None])
         expected[inside] = total[inside] / blur(mask)[inside][:, None]
     assert np.abs(smoothed - expected)[classes == 1].max() < 1e-4
+
+
+def test_neighbour_term_with_both_weights_off_is_zero():
+    """Distance and information weights may both be switched off: no neighbour then pulls."""
+    rng = np.random.default_rng(8)
+    shape = (5, 7)
+    positions = identity_positions(shape) + rng.normal(0, 0.2, (*shape, 2)).astype(np.float32)
+    step = rng.normal(0, 0.5, (*shape, 2)).astype(np.float32)
+    config = OptimizeConfig.model_validate(
+        {"regularization": {"distance": False, "information": False}})
+    assert not neighbour_term(step, positions, None, None, config, None).any()
