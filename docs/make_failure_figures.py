@@ -20,6 +20,17 @@ ROOT = Path(__file__).resolve().parents[1]
 IMG = ROOT / "docs" / "img"
 
 
+def sample_pair(name: str) -> tuple[Path, np.ndarray, np.ndarray]:
+    """Folder, reference and matching of the bundled 64 px sample ``name``."""
+    pair = ROOT / "samples" / "64" / name
+    return pair, read_image(pair / "reference.png"), read_image(pair / "matching.png")
+
+
+def save(fig, name: str, dpi: int = 90) -> None:
+    fig.savefig(IMG / name, dpi=dpi)
+    plt.close(fig)
+
+
 def plateau_pair():
     """Reference: a vertical edge between two plateaus. Matching: a diagonal edge."""
     y, x = np.mgrid[0:32, 0:32].astype(float)
@@ -54,14 +65,11 @@ def plateau_figure() -> None:
     for ax in axes:
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(IMG / "failure-plateau.png", dpi=90)
-    plt.close(fig)
+    save(fig, "failure-plateau.png")
 
 
 def bias_figure() -> None:
-    pair = ROOT / "samples" / "64" / "phantom_rot10"
-    reference = read_image(pair / "reference.png")
-    matching = read_image(pair / "matching.png")
+    _, reference, matching = sample_pair("phantom_rot10")
     raw = determinant_map(image_gradient(reference), image_gradient(matching))
     normed = determinant_map(edge_normalize(*image_gradient(reference), 0.1),
                              edge_normalize(*image_gradient(matching), 0.1))
@@ -73,14 +81,11 @@ def bias_figure() -> None:
         ax.set_title(title, fontsize=9)
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(IMG / "failure-bias.png", dpi=90)
-    plt.close(fig)
+    save(fig, "failure-bias.png")
 
 
 def coherence_figure() -> None:
-    pair = ROOT / "samples" / "64" / "elastic"
-    reference = read_image(pair / "reference.png")
-    matching = read_image(pair / "matching.png")
+    pair, reference, matching = sample_pair("elastic")
     truth = np.load(pair / "field.npy")
     settings = {
         "thesis (8-neighbour average)": {"preset": "thesis"},
@@ -103,8 +108,7 @@ def coherence_figure() -> None:
         ax.axis("off")
     fig.tight_layout()
     fig.subplots_adjust(top=0.85)
-    fig.savefig(IMG / "failure-coherence.png", dpi=80)
-    plt.close(fig)
+    save(fig, "failure-coherence.png", dpi=80)
 
 
 if __name__ == "__main__":

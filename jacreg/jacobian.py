@@ -276,8 +276,8 @@ def evaluate_rows(
     # unit direction -grad / |grad|, zero where |grad| is ~0
     norm = np.abs(grad)
     tiny = np.float32(1e-12)
-    scale = np.divide(np.float32(-1.0), norm, out=np.zeros_like(norm), where=norm > tiny)
+    inverse = np.divide(np.float32(-1.0), norm, out=np.zeros_like(norm), where=norm > tiny)
     if free is not None:
-        scale[free] = 0.0
-    direction = np.multiply(grad, scale, out=grad)
+        inverse[free] = 0.0
+    direction = np.multiply(grad, inverse, out=grad)
     return Evaluation(det=det, cost=cost, direction=direction, free=free)

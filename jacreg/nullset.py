@@ -21,25 +21,7 @@ OFFSETS: tuple[tuple[int, int], ...] = (
     (0, 1), (1, 0), (1, 1), (1, -1),
     (0, -1), (-1, 0), (-1, -1), (-1, 1),
 )
-FORWARD = OFFSETS[:4]
-
 _EIGHT = np.ones((3, 3), dtype=bool)
-
-
-def shifted(array: np.ndarray, dy: int, dx: int) -> np.ndarray:
-    """``out[i, j] = array[i + dy, j + dx]``, edge-replicated outside (mask with :func:`inside`)."""
-    h, w = array.shape[:2]
-    pad = [(1, 1), (1, 1)] + [(0, 0)] * (array.ndim - 2)
-    padded = np.pad(array, pad, mode="edge")
-    return padded[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
-
-
-def inside(shape: tuple[int, int], dy: int, dx: int) -> np.ndarray:
-    """Bool mask of nodes whose neighbour at offset ``(dy, dx)`` exists."""
-    h, w = shape
-    rows = (np.arange(h) + dy >= 0) & (np.arange(h) + dy < h)
-    cols = (np.arange(w) + dx >= 0) & (np.arange(w) + dx < w)
-    return rows[:, None] & cols[None, :]
 
 
 def sign_classes(det: np.ndarray, near_zero: float) -> np.ndarray:
@@ -88,18 +70,18 @@ def crossing_points(decomposition: Decomposition) -> np.ndarray:
     """
     classes, det, pos = decomposition.classes, decomposition.det, decomposition.positions
     points = []
-    for dy, dx in FORWARD:
-        crossed = inside(classes.shape, dy, dx) & (
-            classes.astype(np.int16) * shifted(classes, dy, dx) < 0
-        )
-        t = crossing_fraction(det[crossed], shifted(det, dy, dx)[crossed])[:, None]
-        p_k = pos[crossed]
-        points.append(p_k + t * (shifted(pos, dy, dx)[crossed] - p_k))
+    for (c_k, c_n), (d_k, d_n), (p_k, p_n) in zip(
+            _forward_pairs(classes), _forward_pairs(det), _forward_pairs(pos), strict=True):
+        crossed = np.multiply(c_k, c_n, dtype=np.int8) < 0
+        t = crossing_fraction(d_k[crossed], d_n[crossed])[:, None]
+        start = p_k[crossed]
+        points.append(start + t * (p_n[crossed] - start))
     return np.concatenate(points, axis=0) if points else np.empty((0, 2))
 
 
 def _forward_pairs(array: np.ndarray):
-    """``(a_k, a_n)`` views for every connection of each forward direction (no padding)."""
+    """``(a_k, a_n)`` views over the first two axes for every connection of each forward
+    direction, (0, 1), (1, 0), (1, 1), (1, -1) as in :data:`OFFSETS` (no padding)."""
     yield array[:, :-1], array[:, 1:]  # (0, 1)
     yield array[:-1, :], array[1:, :]  # (1, 0)
     yield array[:-1, :-1], array[1:, 1:]  # (1, 1)

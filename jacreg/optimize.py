@@ -120,7 +120,7 @@ def adapt_lengths(lengths: np.ndarray, step: np.ndarray, previous: np.ndarray,
     A node that oscillates around its optimum (the thesis's "restless" mesh)
     takes ever shorter steps; one still travelling keeps the full length.
     """
-    turn = (step * previous).sum(axis=-1)
+    turn = (as_complex(step) * np.conjugate(as_complex(previous))).real  # step . previous
     grown = np.minimum(lengths * STEP_GROW, np.float32(h_max))
     return np.where(turn < 0, lengths * STEP_SHRINK, np.where(turn > 0, grown, lengths))
 
@@ -138,7 +138,7 @@ def _view(padded: np.ndarray, dy: int, dx: int) -> np.ndarray:
 
 def _clear_border(weight: np.ndarray, dy: int, dx: int, top: bool = True,
                   bottom: bool = True) -> np.ndarray:
-    """Zero the weights of nodes whose (dy, dx) neighbour lies outside the mesh.
+    """Zero the weights (or flags) of nodes whose (dy, dx) neighbour lies outside the mesh.
 
     ``weight`` covers whole mesh rows; ``top`` / ``bottom`` say whether its first
     / last row is the mesh's (a band in the middle has neighbours above and below).
@@ -244,7 +244,8 @@ def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool)
             np.copyto(weight, np.float32(0.0), where=differs)
             if not spring:
                 # a signed node and a neighbour of another class: the boundary node between
-                where = _inside_mesh(np.nonzero(differs & signed), dy, dx, pos.shape, top, bottom)
+                boundary = _clear_border(differs & signed, dy, dx, top, bottom)
+                where = np.nonzero(boundary)
                 denominator[where] += _boundary_weight(
                     where, neighbour, det, _view(padded["det"], dy, dx), frozen,
                     _view(padded["frozen"], dy, dx), pos)
@@ -265,8 +266,9 @@ def _band_distance_weights(pad_pos: np.ndarray, top: bool,
     A connection's weight is the same from both ends, so it is computed once,
     for the forward half of the neighbourhood, for the band's rows and the halo
     row above; the opposite direction reads it back, shifted by one node, from
-    a buffer whose zero margin stands for the neighbours outside the mesh.
-    Weights to nodes outside the mesh are 0 (the border is cleared by the caller).
+    a buffer with a margin column on each side. Weights toward nodes outside the
+    mesh (the padding) are meaningless here: the caller's ``_clear_border`` zeroes
+    exactly those, in both directions.
     """
     rows, width = pad_pos.shape[0] - 2, pad_pos.shape[1] - 2
     # forward weights of block rows 0 .. rows (the halo row above, then the band)
@@ -278,32 +280,10 @@ def _band_distance_weights(pad_pos: np.ndarray, top: bool,
         np.abs(pad_pos[dy : dy + rows + 1, 1 + dx : 1 + dx + width] - origin, out=forward)
         np.maximum(forward, np.float32(DIST_EPS), out=forward)
         np.divide(np.float32(1.0), forward, out=forward)
-        if dx:  # no neighbour beyond the left / right edge
-            forward[:, -1 if dx == 1 else 0] = 0
-        if top:  # the row above the mesh holds no nodes
-            forward[0] = 0
-        if bottom and dy == 1:  # nor does the row below it
-            forward[-1] = 0
         weights[dy, dx] = forward[1:]
         # node k's weight to k - (dy, dx) is that node's forward weight
         weights[back] = buffer[1 - dy : 1 - dy + rows, 1 - dx : 1 - dx + width]
     return weights
-
-
-def _inside_mesh(where: tuple[np.ndarray, np.ndarray], dy: int, dx: int,
-                 shape: tuple[int, int], top: bool, bottom: bool):
-    """The nodes of ``where`` (a band's row and column indices) whose (dy, dx) neighbour exists."""
-    rows, cols = where
-    keep = np.ones(rows.shape, bool)
-    if dy == -1 and top:
-        keep &= rows > 0
-    elif dy == 1 and bottom:
-        keep &= rows < shape[0] - 1
-    if dx == -1:
-        keep &= cols > 0
-    elif dx == 1:
-        keep &= cols < shape[1] - 1
-    return rows[keep], cols[keep]
 
 
 def _boundary_weight(where, neighbour, det_k, det_n, frozen_k, frozen_n, pos) -> np.ndarray:
@@ -478,7 +458,6 @@ def node_velocity(
     current: Evaluation,
     config: OptimizeConfig,
     decomposition: Decomposition | None,
-    grid: np.ndarray | None = None,
     step: np.ndarray | None = None,
 ) -> np.ndarray:
     """The velocity ``v = g + lambda r`` of every node for one iteration.
@@ -502,9 +481,9 @@ def node_velocity(
     velocity = smooth_field(velocity, reg.fluid_sigma, classes)
     if reg.elastic_sigma > 0:
         velocity += positions
-        _shift_by_grid(velocity, -1, grid)  # the displacement the step leads to, smoothed
+        _shift_by_identity(velocity, -1)  # the displacement the step leads to, smoothed
         target = smooth_field(velocity, reg.elastic_sigma, classes)
-        _shift_by_grid(target, 1, grid)
+        _shift_by_identity(target, 1)
     else:
         target = np.add(velocity, positions, out=velocity)
     velocity = np.subtract(_clip_inside(target), positions, out=target)
@@ -513,15 +492,12 @@ def node_velocity(
     return velocity
 
 
-def _shift_by_grid(vectors: np.ndarray, sign: int, grid: np.ndarray | None) -> np.ndarray:
+def _shift_by_identity(vectors: np.ndarray, sign: int) -> np.ndarray:
     """Add (``sign`` 1) or subtract (-1) the undeformed node positions, in place.
 
-    Without ``grid`` the identity positions are broadcast from two ranges, so no
-    ``(H, W, 2)`` identity mesh is held.
+    The identity positions are broadcast from two ranges, so no ``(H, W, 2)``
+    identity mesh is held.
     """
-    if grid is not None:
-        vectors += sign * grid
-        return vectors
     h, w = vectors.shape[:2]
     vectors[..., 0] += sign * np.arange(w, dtype=np.float32)
     vectors[..., 1] += sign * np.arange(h, dtype=np.float32)[:, None]
@@ -529,22 +505,17 @@ def _shift_by_grid(vectors: np.ndarray, sign: int, grid: np.ndarray | None) -> n
 
 
 def _clip_inside(target: np.ndarray) -> np.ndarray:
-    """Clip ``(H, W, 2)`` positions in place to the image and margin (see :func:`keep_inside`)."""
-    h, w = target.shape[:2]
-    margin_x, margin_y = max(2.0, 0.1 * w), max(2.0, 0.1 * h)
-    np.clip(target[..., 0], -margin_x, w - 1 + margin_x, out=target[..., 0])
-    np.clip(target[..., 1], -margin_y, h - 1 + margin_y, out=target[..., 1])
-    return target
-
-
-def keep_inside(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
-    """Shorten steps so that no node leaves the reference image by more than a margin.
+    """Clip ``(H, W, 2)`` target positions in place to the image and a margin around it.
 
     Outside the image the sampled fields are the replicated border, whose
     direction field can carry a node away for ever. The margin (a tenth of each
     side, at least 2 px) lets border nodes follow content that moves out.
     """
-    return _clip_inside(positions + velocity) - positions
+    h, w = target.shape[:2]
+    margin_x, margin_y = max(2.0, 0.1 * w), max(2.0, 0.1 * h)
+    np.clip(target[..., 0], -margin_x, w - 1 + margin_x, out=target[..., 0])
+    np.clip(target[..., 1], -margin_y, h - 1 + margin_y, out=target[..., 1])
+    return target
 
 
 # ---------------------------------------------------------------------------

@@ -242,6 +242,13 @@ def run_schedule(
     )
 
 
+def _objective_totals(outcome: ScheduleOutcome, positions: np.ndarray,
+                      config: OptimizeConfig) -> tuple[float, float]:
+    """SAD and total cost of the last cycle's objective with the nodes at ``positions``."""
+    ev = evaluate(outcome.fields, outcome.nodes, positions, config)
+    return float(np.abs(ev.det).sum()), float(ev.cost.sum())
+
+
 def register(
     reference: np.ndarray,
     matching: np.ndarray,
@@ -292,14 +299,8 @@ def register(
     original = identity_positions(reference.shape)
     final = cycles[-1].positions
     # the objective's figures first, so the fields are freed before the rendering
-    at_start = evaluate(outcome.fields, outcome.nodes, original, config.optimize)
-    sad = (float(np.abs(at_start.det).sum()), 0.0)
-    cost = (float(at_start.cost.sum()), 0.0)
-    del at_start
-    at_end = evaluate(outcome.fields, outcome.nodes, final, config.optimize)
-    sad = (sad[0], float(np.abs(at_end.det).sum()))
-    cost = (cost[0], float(at_end.cost.sum()))
-    del at_end
+    sad_start, cost_start = _objective_totals(outcome, original, config.optimize)
+    sad_end, cost_end = _objective_totals(outcome, final, config.optimize)
     outcome.fields = outcome.nodes = None
     rendering = render(matching, final)
     history = []
@@ -336,8 +337,8 @@ def register(
     )
     result.metrics = compute_metrics(
         result,
-        sad=sad,
-        cost=cost,
+        sad=(sad_start, sad_end),
+        cost=(cost_start, cost_end),
         ground_truth=ground_truth,
         wall_time_s=time.perf_counter() - started,
     )

@@ -27,6 +27,13 @@ def _smooth_images(shape=(24, 28), seed=0):
     return ref / ref.max(), mat / mat.max()
 
 
+def _jittered_mesh(shape, seed, jitter=0.2):
+    """Node positions near the identity and random own steps, both (H, W, 2) float32."""
+    rng = np.random.default_rng(seed)
+    positions = identity_positions(shape) + rng.normal(0, jitter, (*shape, 2)).astype(np.float32)
+    return positions, rng.normal(0, 0.5, (*shape, 2)).astype(np.float32)
+
+
 def _at(plane, positions):
     """Bilinear samples of a float64 plane at (x, y) positions, border replicated."""
     coords = [positions[..., 1].astype(np.float64), positions[..., 0].astype(np.float64)]
@@ -100,10 +107,8 @@ def test_direction_only_gives_the_same_direction():
 
 def test_neighbour_average_matches_a_direct_loop_over_neighbours():
     """The symmetric distance weights give the METHOD's weighted neighbour mean."""
-    rng = np.random.default_rng(3)
     shape = (7, 9)
-    positions = identity_positions(shape) + rng.normal(0, 0.2, (*shape, 2)).astype(np.float32)
-    step = rng.normal(0, 0.5, (*shape, 2)).astype(np.float32)
+    positions, step = _jittered_mesh(shape, seed=3)
     config = OptimizeConfig.model_validate(
         {"regularization": {"distance": True, "information": False}})
     term = neighbour_term(step, positions, None, None, config, None)
@@ -169,9 +174,7 @@ def test_row_bands_do_not_change_any_result(monkeypatch, kind, local):
         "objective": "determinant" if local else "ngf",
         "regularization": {"kind": kind, "elastic_sigma": 1.0}})
     fields, nodes = reference_fields(ref, config), node_features(mat, config)
-    rng = np.random.default_rng(4)
-    positions = identity_positions(ref.shape) + rng.normal(0, 0.3, (*ref.shape, 2)).astype(
-        np.float32)
+    positions, _ = _jittered_mesh(ref.shape, seed=4, jitter=0.3)
 
     def everything():
         current = evaluate(fields, nodes, positions, config)
@@ -235,10 +238,7 @@ def test_class_smoothing_is_accurate_at_thin_classes():
 
 def test_neighbour_term_with_both_weights_off_is_zero():
     """Distance and information weights may both be switched off: no neighbour then pulls."""
-    rng = np.random.default_rng(8)
-    shape = (5, 7)
-    positions = identity_positions(shape) + rng.normal(0, 0.2, (*shape, 2)).astype(np.float32)
-    step = rng.normal(0, 0.5, (*shape, 2)).astype(np.float32)
+    positions, step = _jittered_mesh((5, 7), seed=8)
     config = OptimizeConfig.model_validate(
         {"regularization": {"distance": False, "information": False}})
     assert not neighbour_term(step, positions, None, None, config, None).any()
