@@ -80,6 +80,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "default, no intensity term": {"optimize.intensity_weight": 0.0},
     "default, fixed sigma": {"optimize.regularization.scale_with_blur": False},
     "default, single scale": {"multiscale.enabled": False},
+    "default, full-size cycles": {"multiscale.downsample": False},
     "opencv-dis": {"method": "opencv-dis"},
     "opencv-farneback": {"method": "opencv-farneback"},
     "simpleitk-demons": {"method": "simpleitk-demons"},
@@ -337,13 +338,15 @@ def run_speed(settings: Settings) -> tuple[list[dict[str, Any]], dict[int, str]]
 
 
 def compare_with_demons(size: int) -> list[dict[str, Any]]:
-    """A full default run and the SimpleITK demons on the same pair (wall time each)."""
+    """A full default run (also without downsampled cycles) and the SimpleITK demons."""
     entry = {"reference": f"{size}/{SPEED_PAIR}/reference.png",
              "matching": f"{size}/{SPEED_PAIR}/matching.png",
              "field": f"{size}/{SPEED_PAIR}/field.npy"}
     ref, mat, truth = load_sample(entry)
     rows = []
-    for name, overrides in (("default", {}), ("simpleitk-demons", {"method": "simpleitk-demons"})):
+    runs = (("default", {}), ("default, full-size cycles", {"multiscale.downsample": False}),
+            ("simpleitk-demons", {"method": "simpleitk-demons"}))
+    for name, overrides in runs:
         started = time.perf_counter()
         try:
             metrics = jacreg.register(ref, mat, overrides, ground_truth=truth).metrics
@@ -775,7 +778,8 @@ def speed_section(data: dict[str, Any]) -> list[str]:
     lines += ["", f"### Full default run beside SimpleITK demons ({data['compare_size']} px, "
               f"`{SPEED_PAIR}`)", "",
               "Wall time of `jacreg.register` with no overrides (the whole multi-scale "
-              "schedule, no iteration cap) and with `method: simpleitk-demons`.", ""]
+              "schedule, no iteration cap), with `multiscale.downsample: false` (every "
+              "cycle at full size) and with `method: simpleitk-demons`.", ""]
     lines += table(["run", "wall s", "iterations", "EPE ratio"],
                    [[r["variant"], _fmt(r.get("wall_time_s"), 2), _fmt(r.get("iterations")),
                      _fmt(r.get("epe_ratio"))] if not r.get("error") else

@@ -63,6 +63,17 @@ class MultiscaleConfig(_Section):
     ] = Field(
         "linear", description="'linear' (B, B-s, ..., 0), 'halving', or an explicit list."
     )
+    downsample: bool = Field(
+        True,
+        description="Run blurred cycles on a mesh downsampled by a power of two (see "
+        "downsample_sigma); off in the thesis preset.",
+    )
+    downsample_sigma: float = Field(
+        2.0,
+        gt=0,
+        description="Downsample a cycle by f only while its blur sqrt(B/2) spans at least "
+        "this many coarse pixels.",
+    )
 
 
 class RegularizationConfig(_Section):
@@ -145,13 +156,14 @@ class RunConfig(_Section):
 #: Settings layered under a config file by ``preset:``.
 PRESETS: dict[str, dict[str, Any]] = {
     # The thesis's chapter-5 settings: K 0.2 on the 8-bit scale, 32 blur passes with
-    # multi-scale, the 8-neighbour weighted average with both weights, no fold guard.
+    # multi-scale, the 8-neighbour weighted average with both weights, no fold guard,
+    # and a node per pixel in every cycle (no downsampled cycles).
     "thesis": {
         "preprocess": {
             "perona_malik": {"conductance": 0.2, "conductance_scale": "absolute"},
             "blur": {"count": 32},
         },
-        "multiscale": {"enabled": True, "schedule": "linear", "step": None},
+        "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False},
         "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3},
         "optimize": {
             "objective": "determinant",

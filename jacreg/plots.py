@@ -109,9 +109,18 @@ def plot_curves(path: Path, history: Sequence[dict]) -> None:
     for ax in axes:
         for start in starts[1:]:
             ax.axvline(start, color="0.5", lw=0.8, ls="--")
-    for start, blur in zip(starts, blurs, strict=True):
+    factors = [row.get("downsample", 1) for row in history if row["iteration"] == 0]
+    ends = [*starts[1:], total[-1]]
+    for start, end, blur, factor in zip(starts, ends, blurs, factors, strict=True):
         axes[0].annotate(f"b={blur}", (start, 1), xycoords=("data", "axes fraction"),
                          fontsize=7, va="top", ha="left", color="0.35")
+        if factor > 1:  # a coarser mesh: its SAD sums over fewer nodes
+            for ax in axes:
+                ax.axvspan(start, end, color="0.9", lw=0, zorder=0)
+    if max(factors) > 1:
+        sizes = ", ".join(f"{f}x{f}" for f in sorted(set(factors) - {1}))
+        axes[0].set_title(f"shaded: cycles on a downsampled mesh, a node per {sizes} px "
+                          "(SAD sums over fewer nodes)", fontsize=8, color="0.35")
     axes[-1].set_xlabel("iteration (all cycles)")
     _save(fig, path)
 

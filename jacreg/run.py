@@ -28,7 +28,7 @@ from .schedule import RegistrationResult, register
 
 HISTORY_COLUMNS = (
     "cycle", "blur", "iteration", "total_iteration", "sad", "md", "mad", "cost",
-    "mean_step", "regions", "crossings",
+    "mean_step", "regions", "crossings", "downsample",
 )
 
 

@@ -20,6 +20,15 @@ from . import __version__
 from .config import OptimizeConfig, RunConfig, blur_schedule, resolve
 from .io import check_pair
 from .jacobian import evaluate, node_features, reference_fields
+from .levels import (
+    downsample,
+    full_size_labels,
+    full_size_points,
+    level_factor,
+    level_settings,
+    level_shape,
+    resample_positions,
+)
 from .metrics import (
     endpoint_error,
     map_jacobian_min,
@@ -27,7 +36,7 @@ from .metrics import (
     mutual_information,
     ncc,
 )
-from .nullset import Decomposition, crossing_points
+from .nullset import Decomposition, crossing_points, decompose
 from .optimize import CycleResult, IterationRecord, fold_fraction, identity_positions, run_cycle
 from .preprocess import blur_pair, diffuse_pair
 from .render import Rendering, render
@@ -43,6 +52,7 @@ class CycleSummary:
     iterations: int
     stop_reason: str
     optimize_time_s: float
+    downsample: int = 1  # factor f of the cycle's mesh (1: a node per pixel)
 
 
 @dataclass
@@ -57,6 +67,7 @@ class CycleEnd:
     classes: np.ndarray  # (H, W) int8 sign classes at the cycle's end (regions: label_regions)
     crossings: np.ndarray  # (N, 2) boundary nodes at the cycle's end
     snapshots: list[tuple[int, np.ndarray]]
+    downsample: int = 1  # the cycle's mesh had a node per f x f pixels
 
     @property
     def iterations(self) -> int:
@@ -197,21 +208,30 @@ def run_schedule(
 
     Each cycle re-preprocesses the pair at its blur count and re-reads the
     nodes' matching gradients; only the end state of each cycle is kept, so
-    memory does not grow with the number of cycles.
+    memory does not grow with the number of cycles. With
+    ``multiscale.downsample`` a blurred cycle runs on a coarser mesh
+    (:mod:`jacreg.levels`); what is kept of it is converted to full size.
     """
     schedule = blur_schedule(config)
     diffused = diffuse_pair(reference, matching, config.preprocess)
-    positions = identity_positions(reference.shape)
+    shape = reference.shape
+    positions = None  # node positions on the current level's grid
     ends: list[CycleEnd] = []
     bar = _progress_bar(progress, len(schedule))
     first = None
     try:
         for index, blur in enumerate(schedule):
             pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
-            fields = reference_fields(pre[0], config.optimize)
-            nodes = node_features(pre[1], config.optimize)
+            factor = level_factor(blur, shape, config.multiscale)
+            level = level_shape(shape, factor)
+            settings = level_settings(cycle_settings(config, blur), factor)
+            fields = reference_fields(downsample(pre[0], level), settings)
+            nodes = node_features(downsample(pre[1], level), settings)
+            positions = (identity_positions(level) if positions is None
+                         else resample_positions(positions, level))
             if bar is not None:
-                bar.set_description(f"cycle {index + 1}/{len(schedule)} blur {blur}")
+                size = f" at 1/{factor} size" if factor > 1 else ""
+                bar.set_description(f"cycle {index + 1}/{len(schedule)} blur {blur}{size}")
 
             def tick(record: IterationRecord) -> None:
                 if bar is not None and record.iteration % 10 == 0:
@@ -219,14 +239,20 @@ def run_schedule(
                     bar.refresh()
 
             cycle = solver(
-                fields, nodes, positions, cycle_settings(config, blur), config.stop, config.mode,
+                fields, nodes, positions, settings, config.stop, config.mode,
                 snapshot_every=config.output.snapshots, on_iteration=tick,
             )
             if first is None:
-                first = (cycle.det_initial, cycle.decomposition_initial)
-            ends.append(CycleEnd(blur, cycle.positions, cycle.records, cycle.stop_reason,
-                                 cycle.optimize_time_s, cycle.decomposition_final.classes,
-                                 crossing_points(cycle.decomposition_final), cycle.snapshots))
+                first = ((cycle.det_initial, cycle.decomposition_initial) if factor == 1
+                         else _full_size_state(pre, identity_positions(shape), config, blur))
+            ends.append(CycleEnd(
+                blur, resample_positions(cycle.positions, shape), cycle.records,
+                cycle.stop_reason, cycle.optimize_time_s,
+                full_size_labels(cycle.decomposition_final.classes, shape),
+                full_size_points(crossing_points(cycle.decomposition_final), level, shape),
+                [(it, resample_positions(pos, shape)) for it, pos in cycle.snapshots],
+                downsample=factor,
+            ))
             positions = cycle.positions
             if len(ends) > 1:  # only the newest end is needed in memory
                 ends[-2].positions = spilled(ends[-2].positions)
@@ -235,11 +261,31 @@ def run_schedule(
     finally:
         if bar is not None:
             bar.close()
+    det_final, last = cycle.det_final, cycle.decomposition_final
+    if factor > 1:  # a schedule that ends blurred: the last state and fields at full size
+        fields = reference_fields(pre[0], cycle_settings(config, blur))
+        nodes = node_features(pre[1], cycle_settings(config, blur))
+        det_final, last = _full_size_state(pre, ends[-1].positions, config, blur,
+                                           fields=(fields, nodes))
     return ScheduleOutcome(
-        cycles=ends, det_initial=first[0], det_final=cycle.det_final,
-        decomposition_first=first[1], decomposition_last=cycle.decomposition_final,
+        cycles=ends, det_initial=first[0], det_final=det_final,
+        decomposition_first=first[1], decomposition_last=last,
         preprocessed=pre, fields=fields, nodes=nodes,
     )
+
+
+def _full_size_state(pre: tuple[np.ndarray, np.ndarray], positions: np.ndarray,
+                     config: RunConfig, blur: int, fields: tuple | None = None
+                     ) -> tuple[np.ndarray, Decomposition]:
+    """Determinant and decomposition of the full-size mesh at ``positions`` (blur ``blur``).
+
+    For the pictures and figures of a cycle that ran downsampled.
+    """
+    settings = cycle_settings(config, blur)
+    if fields is None:
+        fields = (reference_fields(pre[0], settings), node_features(pre[1], settings))
+    det = evaluate(*fields, positions, settings).det
+    return det, decompose(det, positions, settings.near_zero)
 
 
 def _objective_totals(outcome: ScheduleOutcome, positions: np.ndarray,
@@ -311,6 +357,7 @@ def register(
             row = {"cycle": index, "blur": cycle.blur, "iteration": record.iteration,
                    "total_iteration": offset + record.iteration}
             row.update({k: v for k, v in vars(record).items() if k != "iteration"})
+            row["downsample"] = cycle.downsample
             history.append(row)
         snapshots.extend((offset + it, pos) for it, pos in cycle.snapshots)
         offset += cycle.iterations
@@ -323,7 +370,8 @@ def register(
         original=original,
         final=final,
         cycle_positions=[c.positions for c in cycles],
-        cycles=[CycleSummary(c.blur, c.iterations, c.stop_reason, c.optimize_time_s)
+        cycles=[CycleSummary(c.blur, c.iterations, c.stop_reason, c.optimize_time_s,
+                             c.downsample)
                 for c in cycles],
         history=history,
         rendering=rendering,

@@ -1,0 +1,149 @@
+"""Downsampled cycles (``multiscale.downsample``, :mod:`jacreg.levels`)."""
+
+import numpy as np
+import pytest
+
+import jacreg
+from jacreg.config import MultiscaleConfig, OptimizeConfig
+from jacreg.jacobian import evaluate, node_features, reference_fields
+from jacreg.levels import (
+    downsample,
+    full_size_labels,
+    full_size_points,
+    level_factor,
+    level_settings,
+    resample_displacement,
+    resample_positions,
+)
+from jacreg.optimize import identity_positions
+from jacreg.preprocess import gaussian_blur
+
+
+@pytest.mark.parametrize(("blur", "shape", "sigma", "expected"), [
+    (64, (256, 256), 2.0, 2),   # sqrt(32) = 5.7 px: 2.8 coarse px at f = 2, 1.4 at f = 4
+    (32, (256, 256), 2.0, 2),   # exactly 2 coarse px
+    (28, (256, 256), 2.0, 1),
+    (64, (256, 256), 1.0, 4),
+    (200, (256, 256), 1.0, 8),  # sqrt(100) / 8 >= 1 and 256 / 8 = 32 nodes a side
+    (800, (256, 256), 1.0, 8),  # 16 would leave a 16-node mesh
+    (64, (32, 32), 2.0, 1),     # a 32 px image is never made smaller
+    (0, (256, 256), 2.0, 1),
+])
+def test_level_factor(blur, shape, sigma, expected):
+    config = MultiscaleConfig(downsample_sigma=sigma)
+    assert level_factor(blur, shape, config) == expected
+
+
+def test_level_factor_off():
+    assert level_factor(64, (256, 256), MultiscaleConfig(downsample=False)) == 1
+
+
+def test_thesis_preset_keeps_a_node_per_pixel():
+    ref = np.random.default_rng(0).random((64, 64))
+    result = jacreg.register(ref, ref, {"preset": "thesis", "preprocess.blur.count": 64,
+                                        "stop.max_iterations": 2})
+    assert {c["downsample"] for c in result.metrics["cycles"]} == {1}
+
+
+def test_level_settings_convert_every_unit():
+    config = OptimizeConfig(plateau_threshold=0.01, regularization={"fluid_sigma": 1.0})
+    coarse = level_settings(config, 4)
+    assert coarse.step == pytest.approx(config.step / 4)
+    assert coarse.regularization.elastic_sigma == pytest.approx(
+        config.regularization.elastic_sigma / 4)
+    assert coarse.regularization.fluid_sigma == pytest.approx(0.25)
+    assert coarse.edge_eps == pytest.approx(config.edge_eps * 4)
+    assert coarse.plateau_threshold == pytest.approx(0.04)
+    assert coarse.damping == pytest.approx(config.damping * 16)
+    assert coarse.near_zero == pytest.approx(config.near_zero * 16)
+    assert level_settings(config, 1) is config
+
+
+def test_constant_displacement_resamples_exactly():
+    shift = np.empty((64, 48, 2), np.float32)
+    shift[...] = (2.0, -1.5)
+    down = resample_displacement(shift, (16, 12))
+    np.testing.assert_allclose(down, np.broadcast_to([0.5, -0.375], down.shape), atol=1e-6)
+    np.testing.assert_allclose(resample_displacement(down, (64, 48)), shift, atol=1e-6)
+
+
+def test_identity_mesh_stays_identity_across_sizes():
+    coarse = identity_positions((32, 24))
+    np.testing.assert_allclose(resample_positions(coarse, (128, 96)),
+                               identity_positions((128, 96)), atol=1e-5)
+    np.testing.assert_allclose(resample_positions(identity_positions((128, 96)), (32, 24)),
+                               coarse, atol=1e-5)
+
+
+def test_affine_displacement_survives_the_round_trip_inside():
+    # u(x) = A x + t: bilinear upsampling is exact for it away from the border
+    y, x = np.mgrid[0:64, 0:64].astype(np.float32)
+    field = np.stack([0.05 * x - 0.02 * y + 1.0, 0.03 * x + 0.04 * y - 2.0], axis=-1)
+    back = resample_displacement(resample_displacement(field, (32, 32)), (64, 64))
+    np.testing.assert_allclose(back[4:-4, 4:-4], field[4:-4, 4:-4], atol=1e-4)
+
+
+def test_points_and_labels_map_to_full_size():
+    # coarse pixel centre 0 covers full pixels 0 .. f-1: its centre is (f - 1) / 2
+    points = np.array([[0.0, 0.0], [3.0, 1.0]], np.float32)
+    np.testing.assert_allclose(full_size_points(points, (8, 8), (32, 32)),
+                               [[1.5, 1.5], [13.5, 5.5]])
+    labels = np.array([[1, -1], [0, 1]], np.int8)
+    wide = full_size_labels(labels, (4, 4))
+    assert wide.dtype == np.int8
+    np.testing.assert_array_equal(wide, np.kron(labels, np.ones((2, 2), np.int8)))
+
+
+def test_a_coarse_level_sees_the_same_descent_directions():
+    # on a heavily blurred pair, the coarse objective (converted units) points where the
+    # full-size one points at the same image locations
+    rng = np.random.default_rng(3)
+    ref = gaussian_blur(rng.random((128, 128)), 64)
+    mat = np.roll(ref, 2, axis=1)
+    ref, mat = (im / im.max() for im in (ref, mat))
+    config = OptimizeConfig()
+    directions = {}
+    for factor in (1, 2):
+        level = (128 // factor, 128 // factor)
+        settings = level_settings(config, factor)
+        fields = reference_fields(downsample(ref.astype(np.float32), level), settings)
+        nodes = node_features(downsample(mat.astype(np.float32), level), settings)
+        ev = evaluate(fields, nodes, identity_positions(level), settings)
+        directions[factor] = ev.direction
+    # the full-size directions averaged over each 2x2 block of pixels
+    fine = downsample(directions[1], (64, 64))
+    inner = (slice(8, -8), slice(8, -8))
+    cosine = (fine[inner] * directions[2][inner]).sum(-1) / (
+        np.linalg.norm(fine[inner], axis=-1) * np.linalg.norm(directions[2][inner], axis=-1)
+        + 1e-12)
+    assert np.median(cosine) > 0.98
+
+
+def test_downsampled_run_recovers_a_translation_and_reports_full_size(smooth_pair):
+    reference, matching = (np.kron(im, np.ones((2, 2))) for im in smooth_pair)  # 64 px
+    truth = np.empty((*reference.shape, 2))
+    truth[...] = (2.0, 1.0)  # reference(x) = matching(x + (2, 1)) in the 64 px frame
+    outcome = {}
+    for downsampled in (True, False):
+        result = jacreg.register(reference, matching, {
+            "multiscale.downsample": downsampled, "preprocess.blur.count": 48,
+            "multiscale.step": 8}, ground_truth=truth)
+        outcome[downsampled] = result
+    on = outcome[True]
+    assert [c["downsample"] for c in on.metrics["cycles"]] == [2, 2, 2, 1, 1, 1, 1]
+    assert on.metrics["epe_ratio"] < 0.3
+    assert on.metrics["epe_ratio"] < outcome[False].metrics["epe_ratio"] + 0.05
+    shape = reference.shape
+    assert all(p.shape == (*shape, 2) for p in on.cycle_positions)
+    assert all(c.shape == shape for c in on.cycle_classes)
+    assert on.det_initial.shape == shape and on.decomposition_first.classes.shape == shape
+
+
+def test_a_schedule_ending_blurred_gives_full_size_figures(smooth_pair):
+    reference, matching = (np.kron(im, np.ones((2, 2))) for im in smooth_pair)
+    result = jacreg.register(reference, matching, {"multiscale.schedule": [48, 40],
+                                                   "stop.max_iterations": 5})
+    assert [c["downsample"] for c in result.metrics["cycles"]] == [2, 2]
+    assert result.det_final.shape == reference.shape
+    assert result.decomposition_last.classes.shape == reference.shape
+    assert np.isfinite(result.metrics["sad_final"])
