@@ -45,14 +45,18 @@ class Decomposition:
     positions: np.ndarray  # (H, W, 2)
 
 
-def decompose(det: np.ndarray, positions: np.ndarray, near_zero: float) -> Decomposition:
+def decompose(det: np.ndarray, positions: np.ndarray, near_zero: float,
+              classes: np.ndarray | None = None) -> Decomposition:
     """Freeze the sign classes and the data the crossing points are computed from.
 
     ``det`` and ``positions`` are referenced, not copied: the optimizer makes new
     arrays every iteration and never writes into old ones, so a reference is
-    as frozen as a copy and costs no memory.
+    as frozen as a copy and costs no memory. ``classes``: ``sign_classes(det,
+    near_zero)`` if the caller has it already.
     """
-    return Decomposition(sign_classes(det, near_zero), det, positions)
+    if classes is None:
+        classes = sign_classes(det, near_zero)
+    return Decomposition(classes, det, positions)
 
 
 def crossing_fraction(det_k: np.ndarray, det_n: np.ndarray) -> np.ndarray:
@@ -71,7 +75,7 @@ def crossing_points(decomposition: Decomposition) -> np.ndarray:
     classes, det, pos = decomposition.classes, decomposition.det, decomposition.positions
     points = []
     for (c_k, c_n), (d_k, d_n), (p_k, p_n) in zip(
-            _forward_pairs(classes), _forward_pairs(det), _forward_pairs(pos), strict=True):
+            forward_pairs(classes), forward_pairs(det), forward_pairs(pos), strict=True):
         crossed = np.multiply(c_k, c_n, dtype=np.int8) < 0
         t = crossing_fraction(d_k[crossed], d_n[crossed])[:, None]
         start = p_k[crossed]
@@ -79,7 +83,7 @@ def crossing_points(decomposition: Decomposition) -> np.ndarray:
     return np.concatenate(points, axis=0) if points else np.empty((0, 2))
 
 
-def _forward_pairs(array: np.ndarray):
+def forward_pairs(array: np.ndarray):
     """``(a_k, a_n)`` views over the first two axes for every connection of each forward
     direction, (0, 1), (1, 0), (1, 1), (1, -1) as in :data:`OFFSETS` (no padding)."""
     yield array[:, :-1], array[:, 1:]  # (0, 1)
@@ -92,7 +96,7 @@ def count_crossings(classes: np.ndarray) -> int:
     """Number of mesh connections whose nodes have strictly opposite signs."""
     # classes are -1, 0, 1: the product of the two ends is -1 exactly on a crossing
     return sum(int(np.count_nonzero(np.multiply(a, b, dtype=np.int8) < 0))
-               for a, b in _forward_pairs(classes))
+               for a, b in forward_pairs(classes))
 
 
 def count_regions(classes: np.ndarray) -> int:

@@ -39,6 +39,7 @@ from .nullset import (
     count_crossings,
     crossing_fraction,
     decompose,
+    forward_pairs,
     sign_classes,
 )
 from .nullset import count_regions as region_count
@@ -188,11 +189,11 @@ def neighbour_term(
         if current.free is not None:
             info[current.free] = 0
         padded["info"] = _pad(info.astype(np.float32, copy=False))
+    boundary = None
     if decomposition is not None:
         padded["classes"] = _pad(decomposition.classes)
-        padded["frozen"] = _pad(as_complex(
-            np.ascontiguousarray(decomposition.positions, dtype=np.float32)))
-        padded["det"] = _pad(decomposition.det)
+        if not spring:
+            boundary = boundary_weights(decomposition, pos)
     mean = np.empty(shape, np.complex64)
     # band by band, each band with its padded rows (one halo row above and below),
     # so that the per-direction temporaries stay in cache
@@ -200,19 +201,24 @@ def neighbour_term(
         block = slice(rows.start, rows.stop + 2)
         mean[rows] = _neighbour_mean(
             {name: array[block] for name, array in padded.items()}, reg,
-            top=rows.start == 0, bottom=rows.stop == shape[0])
+            top=rows.start == 0, bottom=rows.stop == shape[0],
+            boundary=None if boundary is None else boundary[rows])
     if spring:
         mean -= carried
         mean *= np.float32(reg.spring_stiffness)
     return as_vectors(mean)
 
 
-def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool) -> np.ndarray:
+def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool,
+                    boundary: np.ndarray | None = None) -> np.ndarray:
     """The weighted neighbour mean of ``carried`` for one band of rows (complex).
 
     ``padded`` holds the band's arrays with one row and column of neighbours on
-    each side (``_view`` reads the neighbour at an offset). Spring mode: plain
-    mean (0 where a node has no coupled neighbour, so that its pull is zero).
+    each side (``_view`` reads the neighbour at an offset); in the local modes
+    neighbours of another class are left out and ``boundary`` (the band's rows
+    of :func:`boundary_weights`) adds the weights of the boundary nodes, which
+    carry no velocity. Spring mode: plain mean (0 where a node has no coupled
+    neighbour, so that its pull is zero).
     """
     spring = reg.kind == "spring"
     pos = _view(padded["pos"], 0, 0)
@@ -220,9 +226,6 @@ def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool)
     local = "classes" in padded
     if local:
         classes = _view(padded["classes"], 0, 0)
-        det = _view(padded["det"], 0, 0)
-        frozen = _view(padded["frozen"], 0, 0)
-        signed = classes != 0
     distance = _band_distance_weights(padded["pos"], top, bottom) if (
         reg.distance and not spring) else None
     numerator = np.zeros(pos.shape, np.complex64)
@@ -238,19 +241,12 @@ def _neighbour_mean(padded: dict[str, np.ndarray], reg, top: bool, bottom: bool)
         else:  # both weights switched off: only boundary nodes (local modes) remain
             weight = np.zeros(pos.shape, np.float32)
         _clear_border(weight, dy, dx, top, bottom)
-        if local:
-            neighbour = _view(padded["classes"], dy, dx)
-            differs = classes != neighbour
-            np.copyto(weight, np.float32(0.0), where=differs)
-            if not spring:
-                # a signed node and a neighbour of another class: the boundary node between
-                boundary = _clear_border(differs & signed, dy, dx, top, bottom)
-                where = np.nonzero(boundary)
-                denominator[where] += _boundary_weight(
-                    where, neighbour, det, _view(padded["det"], dy, dx), frozen,
-                    _view(padded["frozen"], dy, dx), pos)
+        if local:  # no pull from a neighbour of another class
+            np.copyto(weight, np.float32(0.0), where=classes != _view(padded["classes"], dy, dx))
         numerator += weight * _view(carried, dy, dx)
         denominator += weight
+    if boundary is not None:
+        denominator += boundary
     if spring:  # no coupled neighbour: the node's own displacement, so that the pull is 0
         numerator[denominator <= 0] = _view(carried, 0, 0)[denominator <= 0]
         denominator[denominator <= 0] = 1
@@ -286,21 +282,37 @@ def _band_distance_weights(pad_pos: np.ndarray, top: bool,
     return weights
 
 
-def _boundary_weight(where, neighbour, det_k, det_n, frozen_k, frozen_n, pos) -> np.ndarray:
-    """Distance weights of the boundary nodes between the nodes ``where`` and one neighbour.
+def boundary_weights(decomposition: Decomposition, positions: np.ndarray) -> np.ndarray:
+    """Each node's summed distance weights ``w_dist(b)`` of its boundary nodes, ``(H, W)``.
 
-    ``where`` are signed nodes whose neighbour has another class. Opposite signs:
-    the boundary sits at the linear zero crossing of the frozen determinants
-    between the frozen positions. Next to a near-zero neighbour: the boundary
-    is that neighbour. Only these few nodes next to the nullset are computed.
+    A mesh connection between nodes of different classes holds a boundary node
+    for each signed end: at the linear zero crossing of the frozen determinants,
+    between the frozen positions, when both ends are signed; on the near-zero end
+    otherwise (a near-zero node itself gets none). ``positions`` (complex) are
+    where the nodes are now, which the weights measure from. Each connection is
+    visited once, from the forward half of the neighbourhood, and only the few
+    connections next to the nullset are computed, as index arrays.
     """
-    if where[0].size == 0:
-        return np.zeros(0, np.float32)
-    t = crossing_fraction(det_k[where], det_n[where]).astype(np.float32)
-    t[neighbour[where] == 0] = 1.0
-    at_k = frozen_k[where]
-    boundary = at_k + t * (frozen_n[where] - at_k)
-    return 1.0 / np.maximum(np.abs(boundary - pos[where]), np.float32(DIST_EPS))
+    classes, det = decomposition.classes, decomposition.det
+    frozen = as_complex(np.ascontiguousarray(decomposition.positions, dtype=np.float32))
+    total = np.zeros(classes.shape, np.float32)
+    for c_pair, d_pair, f_pair, p_pair, t_pair in zip(
+            forward_pairs(classes), forward_pairs(det), forward_pairs(frozen),
+            forward_pairs(positions), forward_pairs(total), strict=True):
+        crossed = np.nonzero(c_pair[0] != c_pair[1])
+        ends = [(a[crossed], b[crossed]) for a, b in (c_pair, d_pair, f_pair)]
+        for this, other in ((0, 1), (1, 0)):
+            (c_this, c_other), (d_this, d_other), (f_this, f_other) = (
+                (pair[this], pair[other]) for pair in ends)
+            signed = c_this != 0
+            t = crossing_fraction(d_this[signed], d_other[signed]).astype(np.float32)
+            t[c_other[signed] == 0] = 1.0  # the boundary is on the near-zero neighbour
+            at = f_this[signed]
+            point = at + t * (f_other[signed] - at)
+            where = tuple(index[signed] for index in crossed)
+            gap = np.abs(point - p_pair[this][where])
+            t_pair[this][where] += 1.0 / np.maximum(gap, np.float32(DIST_EPS))
+    return total
 
 
 def smooth_field(vectors: np.ndarray, sigma: float,
@@ -650,10 +662,11 @@ def run_cycle(
     if config.adaptive_step:
         lengths = np.full(positions.shape[:2], config.step, np.float32)
     previous = None
+    classes = decomposition.classes
     while True:
         iteration += 1
-        if mode == "local-non-rigid" and iteration > 1:
-            decomposition = decompose(current.det, positions, config.near_zero)
+        if mode == "local-non-rigid" and iteration > 1:  # classes: those of the last record
+            decomposition = decompose(current.det, positions, config.near_zero, classes)
         step = gradient_step(fields, nodes, positions, current, config, lengths)
         if lengths is not None:
             if previous is not None:
@@ -677,7 +690,8 @@ def run_cycle(
             reason = verdict
             break
     elapsed = time.perf_counter() - started
-    final = decompose(current.det, positions, config.near_zero)
+    final = decompose(current.det, positions, config.near_zero,
+                      classes if mode != "local-rigid" else None)
     return CycleResult(
         positions=positions,
         records=records,

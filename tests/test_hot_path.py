@@ -128,6 +128,53 @@ def test_neighbour_average_matches_a_direct_loop_over_neighbours():
     np.testing.assert_allclose(term, expected, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("frozen_shift", [0.0, 0.3])  # non-rigid (frozen = current), rigid
+def test_local_neighbour_average_matches_a_direct_loop_with_boundary_nodes(frozen_shift):
+    """METHOD section 4, node by node: same-class neighbours pull; a neighbour of another
+    class is replaced by its boundary node (zero velocity, distance weight only)."""
+    from types import SimpleNamespace
+
+    from jacreg.nullset import Decomposition, crossing_fraction
+
+    shape = (9, 11)
+    rng = np.random.default_rng(8)
+    positions, step = _jittered_mesh(shape, seed=6)
+    frozen = positions + np.float32(frozen_shift) * rng.normal(size=positions.shape).astype(
+        np.float32)
+    det = rng.normal(size=shape).astype(np.float32)
+    classes = np.sign(det).astype(np.int8)
+    classes[rng.random(shape) < 0.15] = 0  # some near-zero nodes
+    cost = np.abs(det) + np.float32(0.01)
+    grad_norm = rng.random(shape).astype(np.float32)
+    current = SimpleNamespace(cost=cost, free=None)
+    nodes = SimpleNamespace(grad_norm=grad_norm)
+    config = OptimizeConfig()
+    term = neighbour_term(step, positions, current, nodes, config,
+                          Decomposition(classes, det, frozen))
+    info = grad_norm / np.maximum(cost, max(config.damping, 1e-12))
+    expected = np.zeros_like(term)
+    for i in range(shape[0]):  # the slow reference, on purpose
+        for j in range(shape[1]):
+            num, den = np.zeros(2), 0.0
+            for di in (-1, 0, 1):
+                for dj in (-1, 0, 1):
+                    n_i, n_j = i + di, j + dj
+                    if (di, dj) == (0, 0) or not (0 <= n_i < shape[0] and 0 <= n_j < shape[1]):
+                        continue
+                    if classes[n_i, n_j] == classes[i, j]:
+                        gap = np.linalg.norm(positions[n_i, n_j] - positions[i, j])
+                        weight = 1 / max(gap, 1e-3) + info[n_i, n_j]
+                        num += weight * step[n_i, n_j]
+                        den += weight
+                    elif classes[i, j] != 0:  # the boundary node between the two
+                        t = (1.0 if classes[n_i, n_j] == 0
+                             else crossing_fraction(det[i, j], det[n_i, n_j]))
+                        point = frozen[i, j] + t * (frozen[n_i, n_j] - frozen[i, j])
+                        den += 1 / max(np.linalg.norm(point - positions[i, j]), 1e-3)
+            expected[i, j] = num / den if den > 0 else 0.0
+    np.testing.assert_allclose(term, expected, rtol=2e-5, atol=1e-6)
+
+
 def test_fold_guard_leaves_no_flipped_triangle_under_a_violent_step():
     rng = np.random.default_rng(5)
     positions = identity_positions((40, 50))
