@@ -434,6 +434,9 @@ def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     ok_low = np.zeros(h * w, bool)
     ok_up.reshape(shape)[:-1, :-1] = ok_upper
     ok_low.reshape(shape)[:-1, :-1] = ok_lower
+    # a cell with a triangle that was positive; never a node of the last row or column,
+    # so the flat offsets below cannot wrap around to a cell of another row
+    checkable = ok_up | ok_low
     nodes = np.flatnonzero(offenders)
     scratch = np.zeros(h * w, bool)  # marks for de-duplicating index sets, kept all False
     attempt = 0
@@ -441,13 +444,9 @@ def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         step[nodes] *= np.float32(0.5) if attempt < FOLD_HALVINGS else np.float32(0.0)
         attempt += 1
         # the cells having a shortened node as a corner: top-left at node - (0|1, 0|w)
-        row, col = np.divmod(nodes, w)
-        cells = []
-        for d_row, d_col in ((0, 0), (0, -1), (-1, 0), (-1, -1)):
-            valid = ((row + d_row >= 0) & (row + d_row < h - 1)
-                     & (col + d_col >= 0) & (col + d_col < w - 1))
-            cells.append(nodes[valid] + d_row * w + d_col)
-        cells = _distinct(cells, scratch)
+        cells = np.concatenate([nodes, nodes - 1, nodes - w, nodes - w - 1])
+        cells = cells[cells >= 0]
+        cells = _distinct([cells[checkable[cells]]], scratch)
         up, low = _cell_areas(start, step, cells, w)
         flip_up = ok_up[cells] & (up <= 0)
         flip_low = ok_low[cells] & (low <= 0)
