@@ -79,6 +79,7 @@ class NodeFeatures:
     m_y: np.ndarray
     value: np.ndarray  # preprocessed matching intensity M(x_k)
     grad_norm: np.ndarray  # |∇M(x_k)| of the raw gradient (information weight)
+    information_scale: float = 1.0  # factor on |gM| / |d| (downsampled levels: jacreg.levels)
 
     @cached_property
     def m_conj(self) -> np.ndarray:
@@ -131,7 +132,8 @@ def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> Reference
     return ReferenceFields(values, jacobian)
 
 
-def node_features(matching: np.ndarray, config: OptimizeConfig) -> NodeFeatures:
+def node_features(matching: np.ndarray, config: OptimizeConfig,
+                  information_scale: float = 1.0) -> NodeFeatures:
     """Read every node's matching gradient (and intensity) at its original pixel."""
     mat_x, mat_y, m_x, m_y = objective_gradient(matching, config)
     return NodeFeatures(
@@ -139,6 +141,7 @@ def node_features(matching: np.ndarray, config: OptimizeConfig) -> NodeFeatures:
         m_y=m_y.astype(np.float32),
         value=np.asarray(matching, dtype=np.float32),
         grad_norm=np.hypot(mat_x, mat_y).astype(np.float32),
+        information_scale=information_scale,
     )
 
 

@@ -186,6 +186,8 @@ def neighbour_term(
     if not spring and reg.information:
         floor = np.float32(max(config.damping, 1e-12))
         info = nodes.grad_norm / np.maximum(current.cost, floor)
+        if nodes.information_scale != 1:
+            info *= np.float32(nodes.information_scale)
         if current.free is not None:
             info[current.free] = 0
         padded["info"] = _pad(info.astype(np.float32, copy=False))
@@ -439,10 +441,13 @@ def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     checkable = ok_up | ok_low
     nodes = np.flatnonzero(offenders)
     scratch = np.zeros(h * w, bool)  # marks for de-duplicating index sets, kept all False
-    attempt = 0
+    halvings = np.zeros(h * w, np.uint8)  # per node: how often its step was halved
     while nodes.size:
-        step[nodes] *= np.float32(0.5) if attempt < FOLD_HALVINGS else np.float32(0.0)
-        attempt += 1
+        # each node is halved up to FOLD_HALVINGS times, then stopped, on its own count:
+        # a node that first offends late in the loop is halved, not stopped at once
+        spent = halvings[nodes] >= FOLD_HALVINGS
+        step[nodes] *= np.where(spent, np.float32(0.0), np.float32(0.5))
+        halvings[nodes[~spent]] += 1
         # the cells having a shortened node as a corner: top-left at node - (0|1, 0|w)
         cells = np.concatenate([nodes, nodes - 1, nodes - w, nodes - w - 1])
         cells = cells[cells >= 0]

@@ -24,9 +24,11 @@ from .levels import (
     downsample,
     full_size_labels,
     full_size_points,
+    information_scale,
     level_factor,
     level_settings,
     level_shape,
+    level_stop,
     resample_positions,
 )
 from .metrics import (
@@ -226,7 +228,8 @@ def run_schedule(
             level = level_shape(shape, factor)
             settings = level_settings(cycle_settings(config, blur), factor)
             fields = reference_fields(downsample(pre[0], level), settings)
-            nodes = node_features(downsample(pre[1], level), settings)
+            nodes = node_features(downsample(pre[1], level), settings,
+                                  information_scale(settings, factor))
             positions = (identity_positions(level) if positions is None
                          else resample_positions(positions, level))
             if bar is not None:
@@ -239,7 +242,7 @@ def run_schedule(
                     bar.refresh()
 
             cycle = solver(
-                fields, nodes, positions, settings, config.stop, config.mode,
+                fields, nodes, positions, settings, level_stop(config.stop, factor), config.mode,
                 snapshot_every=config.output.snapshots, on_iteration=tick,
             )
             if first is None:
@@ -267,6 +270,8 @@ def run_schedule(
         nodes = node_features(pre[1], cycle_settings(config, blur))
         det_final, last = _full_size_state(pre, ends[-1].positions, config, blur,
                                            fields=(fields, nodes))
+        # the last cycle's classes and crossings as the full-size mesh has them
+        ends[-1].classes, ends[-1].crossings = last.classes, crossing_points(last)
     return ScheduleOutcome(
         cycles=ends, det_initial=first[0], det_final=det_final,
         decomposition_first=first[1], decomposition_last=last,

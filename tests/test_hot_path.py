@@ -147,7 +147,7 @@ def test_local_neighbour_average_matches_a_direct_loop_with_boundary_nodes(froze
     cost = np.abs(det) + np.float32(0.01)
     grad_norm = rng.random(shape).astype(np.float32)
     current = SimpleNamespace(cost=cost, free=None)
-    nodes = SimpleNamespace(grad_norm=grad_norm)
+    nodes = SimpleNamespace(grad_norm=grad_norm, information_scale=1.0)
     config = OptimizeConfig()
     term = neighbour_term(step, positions, current, nodes, config,
                           Decomposition(classes, det, frozen))

@@ -1,21 +1,24 @@
 """Downsampled cycles (``multiscale.downsample``, :mod:`jacreg.levels`)."""
 
+import cv2
 import numpy as np
 import pytest
 
 import jacreg
-from jacreg.config import MultiscaleConfig, OptimizeConfig
+from jacreg.config import MultiscaleConfig, OptimizeConfig, StopConfig
 from jacreg.jacobian import evaluate, node_features, reference_fields
 from jacreg.levels import (
     downsample,
     full_size_labels,
     full_size_points,
+    information_scale,
     level_factor,
     level_settings,
+    level_stop,
     resample_displacement,
     resample_positions,
 )
-from jacreg.optimize import identity_positions
+from jacreg.optimize import fold_fraction, identity_positions, triangle_areas
 from jacreg.preprocess import gaussian_blur
 
 
@@ -45,8 +48,10 @@ def test_thesis_preset_keeps_a_node_per_pixel():
     assert {c["downsample"] for c in result.metrics["cycles"]} == {1}
 
 
-def test_level_settings_convert_every_unit():
-    config = OptimizeConfig(plateau_threshold=0.01, regularization={"fluid_sigma": 1.0})
+@pytest.mark.parametrize("objective", ["determinant", "normalized-determinant", "ngf"])
+def test_level_settings_convert_every_unit(objective):
+    config = OptimizeConfig(objective=objective, plateau_threshold=0.01,
+                            regularization={"fluid_sigma": 1.0})
     coarse = level_settings(config, 4)
     assert coarse.step == pytest.approx(config.step / 4)
     assert coarse.regularization.elastic_sigma == pytest.approx(
@@ -54,9 +59,41 @@ def test_level_settings_convert_every_unit():
     assert coarse.regularization.fluid_sigma == pytest.approx(0.25)
     assert coarse.edge_eps == pytest.approx(config.edge_eps * 4)
     assert coarse.plateau_threshold == pytest.approx(0.04)
-    assert coarse.damping == pytest.approx(config.damping * 16)
-    assert coarse.near_zero == pytest.approx(config.near_zero * 16)
+    # the raw determinant is a product of two gradients; the normalised costs have no units
+    power = 2 if objective == "determinant" else 0
+    assert coarse.damping == pytest.approx(config.damping * 4**power)
+    assert coarse.near_zero == pytest.approx(config.near_zero * 4**power)
+    assert coarse.intensity_weight == pytest.approx(config.intensity_weight * 4**power)
+    assert information_scale(config, 4) == 4**power
     assert level_settings(config, 1) is config
+
+
+def test_stop_tolerance_is_in_image_pixels():
+    stop = StopConfig(tol=1e-3)
+    assert level_stop(stop, 2).tol == pytest.approx(5e-4)
+    assert level_stop(stop, 1) is stop
+
+
+@pytest.mark.parametrize("objective", ["determinant", "ngf"])
+def test_a_coarse_level_weighs_information_against_distance_as_full_size(objective):
+    """The information weight |gM|/|d| must scale like the distance weight, 1/length."""
+    rng = np.random.default_rng(4)
+    ref = gaussian_blur(rng.random((128, 128)), 64)
+    ref = (ref / ref.max()).astype(np.float32)
+    mat = np.roll(ref, 2, axis=0)
+    config = OptimizeConfig(objective=objective)
+    ratios = {}
+    for factor in (1, 2):
+        level = (128 // factor, 128 // factor)
+        settings = level_settings(config, factor)
+        nodes = node_features(downsample(mat, level), settings,
+                              information_scale(settings, factor))
+        fields = reference_fields(downsample(ref, level), settings)
+        ev = evaluate(fields, nodes, identity_positions(level), settings)
+        info = nodes.grad_norm * nodes.information_scale / np.maximum(
+            ev.cost, max(settings.damping, 1e-12))
+        ratios[factor] = np.median(info) / factor  # the distance weight of a neighbour: f
+    assert ratios[2] == pytest.approx(ratios[1], rel=0.3)
 
 
 def test_constant_displacement_resamples_exactly():
@@ -75,12 +112,25 @@ def test_identity_mesh_stays_identity_across_sizes():
                                coarse, atol=1e-5)
 
 
-def test_affine_displacement_survives_the_round_trip_inside():
-    # u(x) = A x + t: bilinear upsampling is exact for it away from the border
+def test_affine_displacement_survives_the_round_trip_everywhere():
+    # u(x) = A x + t: area averaging and linear interpolation on the mesh reproduce it,
+    # out to the border (the outer cells' planes are extended)
     y, x = np.mgrid[0:64, 0:64].astype(np.float32)
     field = np.stack([0.05 * x - 0.02 * y + 1.0, 0.03 * x + 0.04 * y - 2.0], axis=-1)
     back = resample_displacement(resample_displacement(field, (32, 32)), (64, 64))
-    np.testing.assert_allclose(back[4:-4, 4:-4], field[4:-4, 4:-4], atol=1e-4)
+    np.testing.assert_allclose(back, field, atol=1e-4)
+
+
+def test_upsampling_carries_no_fold_into_the_finer_mesh():
+    # a coarse node pulled toward its upper-left neighbour: every triangle stays positive,
+    # but the cells around it are not convex, and bilinear interpolation folds them
+    coarse = identity_positions((8, 8))
+    coarse[4, 4] -= np.float32(0.8)
+    assert min(area.min() for area in triangle_areas(coarse)) > 0
+    bilinear = identity_positions((32, 32)) + 4 * cv2.resize(
+        coarse - identity_positions((8, 8)), (32, 32), interpolation=cv2.INTER_LINEAR)
+    assert fold_fraction(bilinear) > 0
+    assert fold_fraction(resample_positions(coarse, (32, 32))) == 0
 
 
 def test_points_and_labels_map_to_full_size():
