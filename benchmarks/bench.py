@@ -298,7 +298,8 @@ def _compared(first: dict, second: dict) -> str:
     """``second`` named with its ratio, and the gap to ``first`` (absolute and relative)."""
     better, worse = sorted((first, second), key=lambda s: s["epe_ratio"])
     gap = worse["epe_ratio"] - better["epe_ratio"]
-    relative = (f"{worse['variant']}'s is {100 * gap / better['epe_ratio']:.0f} % higher"
+    percent = 100 * gap / better["epe_ratio"] if better["epe_ratio"] > 0 else 0.0
+    relative = (f"{worse['variant']}'s is {percent:.{1 if percent < 10 else 0}f} % higher"
                 if better["epe_ratio"] > 0 else "relative gap n/a")
     named = f"{second['variant']} ({second['epe_ratio']:.3f})"
     return f"{named}, by {gap:.3f} in EPE ratio ({relative})"
@@ -328,7 +329,7 @@ def run_speed(settings: Settings) -> tuple[list[dict[str, Any]], dict[int, str]]
     for size in settings.speed_sizes:
         ref, mat, sources[size] = phantom_pair(size)
         for mode in MODES:
-            repeats = 3 if size <= 128 else 1
+            repeats = 3  # the machine's noise is one-sided: the fastest run is the figure
             runs = [speed_run(ref, mat, mode, settings.speed_iterations) for _ in range(repeats)]
             best = min(runs, key=lambda r: r["per_iteration_s"])
             rows.append(best)
@@ -763,8 +764,8 @@ def speed_section(data: dict[str, Any]) -> list[str]:
              f"Pair `{SPEED_PAIR}` ({sources}), default settings with {over} and "
              f"`stop.max_iterations: {s.speed_iterations}`, so every run does exactly "
              f"{s.speed_iterations} iterations of one cycle. Runs one at a time in this "
-             "process (all cores available to OpenCV); sizes up to 128 px repeated 3 times, "
-             "the fastest kept. Time is `optimize_time_s` (the cycle loop, including the "
+             "process (all cores available to OpenCV); every size repeated 3 times, the "
+             "fastest kept. Time is `optimize_time_s` (the cycle loop, including the "
              "per-iteration figures of `sad.csv`); node-updates/s = nodes x iterations / "
              "that time.", "", "### Time per iteration (ms)", ""]
     def grid(key, fmt):
