@@ -22,7 +22,7 @@ import numpy as np
 
 from .config import MultiscaleConfig, OptimizeConfig, StopConfig
 from .jacobian import row_bands
-from .optimize import identity_positions
+from .optimize import shift_by_identity
 
 #: A coarse mesh keeps at least this many nodes along its shorter side.
 MIN_LEVEL_SIZE = 32
@@ -130,9 +130,11 @@ def interpolate_on_mesh(values: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     one keep their orientation; bilinear interpolation of each cell instead
     folds the finer mesh wherever a coarse cell is not convex. (A finer
     triangle across two coarse ones can still flip where the mesh bends
-    sharply: in local-mode runs about 3 in 100 000 triangles, ten times fewer
+    sharply: in local-mode runs 3 to 6 in 100 000 triangles, ten times fewer
     than with bilinear interpolation.) ``values`` is ``(h, w, C)``.
     """
+    if values.ndim != 3:
+        raise ValueError(f"expected (h, w, C) values, got shape {values.shape}")
     h, w = values.shape[:2]
 
     def coords(size: int, old: int) -> tuple[np.ndarray, np.ndarray]:
@@ -184,7 +186,6 @@ def resample_positions(positions: np.ndarray, shape: tuple[int, int]) -> np.ndar
     old = positions.shape[:2]
     if old == tuple(shape):
         return positions
-    displacement = positions - identity_positions(old)
-    moved = resample_displacement(displacement, shape)
-    moved += identity_positions(shape)
-    return moved
+    # the identity is added and taken away in place, so no identity mesh is allocated
+    displacement = shift_by_identity(np.array(positions, dtype=np.float32), -1)
+    return shift_by_identity(resample_displacement(displacement, shape), 1)

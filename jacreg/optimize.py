@@ -497,9 +497,9 @@ def node_velocity(
     velocity = smooth_field(velocity, reg.fluid_sigma, classes)
     if reg.elastic_sigma > 0:
         velocity += positions
-        _shift_by_identity(velocity, -1)  # the displacement the step leads to, smoothed
+        shift_by_identity(velocity, -1)  # the displacement the step leads to, smoothed
         target = smooth_field(velocity, reg.elastic_sigma, classes)
-        _shift_by_identity(target, 1)
+        shift_by_identity(target, 1)
     else:
         target = np.add(velocity, positions, out=velocity)
     velocity = np.subtract(_clip_inside(target), positions, out=target)
@@ -508,7 +508,7 @@ def node_velocity(
     return velocity
 
 
-def _shift_by_identity(vectors: np.ndarray, sign: int) -> np.ndarray:
+def shift_by_identity(vectors: np.ndarray, sign: int) -> np.ndarray:
     """Add (``sign`` 1) or subtract (-1) the undeformed node positions, in place.
 
     The identity positions are broadcast from two ranges, so no ``(H, W, 2)``

@@ -120,3 +120,19 @@ def test_every_mode_lowers_sad_on_every_32px_sample(mode):
         ref, mat = _pair(pair)
         result = jacreg.register(ref, mat, {**FAST, "preset": "thesis", "mode": mode})
         assert result.metrics["sad_final"] < result.metrics["sad_initial"], pair
+
+
+def test_fold_guard_halves_late_offenders_instead_of_stopping_them():
+    """Halvings are counted per node: on a smooth shear every offending node gets away
+    with a shorter step (a shared round counter stopped some 3000 nodes outright here)."""
+    from jacreg.optimize import fold_guard, identity_positions, triangle_areas
+
+    positions = identity_positions((64, 64))
+    rows, cols = np.mgrid[0:64, 0:64]
+    velocity = np.stack([3 * np.sin(rows / 3.0), 3 * np.cos(cols / 2.5)], -1).astype(np.float32)
+    assert min(area.min() for area in triangle_areas(positions + velocity)) <= 0
+    guarded = fold_guard(positions, velocity)
+    assert min(area.min() for area in triangle_areas(positions + guarded)) > 0
+    shortened = np.any(guarded != velocity, axis=-1)
+    stopped = np.all(guarded == 0, axis=-1) & np.any(velocity != 0, axis=-1)
+    assert shortened.sum() > 1000 and not stopped.any()
