@@ -39,7 +39,6 @@ from .nullset import (
     count_crossings,
     crossing_fraction,
     decompose,
-    forward_pairs,
     sign_classes,
 )
 from .nullset import count_regions as region_count
@@ -293,28 +292,30 @@ def boundary_weights(decomposition: Decomposition, positions: np.ndarray) -> np.
     otherwise (a near-zero node itself gets none). ``positions`` (complex) are
     where the nodes are now, which the weights measure from. Each connection is
     visited once, from the forward half of the neighbourhood, and only the few
-    connections next to the nullset are computed, as index arrays.
+    connections next to the nullset are computed, as flat node indices.
     """
     classes, det = decomposition.classes, decomposition.det
-    frozen = as_complex(np.ascontiguousarray(decomposition.positions, dtype=np.float32))
-    total = np.zeros(classes.shape, np.float32)
-    for c_pair, d_pair, f_pair, p_pair, t_pair in zip(
-            forward_pairs(classes), forward_pairs(det), forward_pairs(frozen),
-            forward_pairs(positions), forward_pairs(total), strict=True):
-        crossed = np.nonzero(c_pair[0] != c_pair[1])
-        ends = [(a[crossed], b[crossed]) for a, b in (c_pair, d_pair, f_pair)]
-        for this, other in ((0, 1), (1, 0)):
-            (c_this, c_other), (d_this, d_other), (f_this, f_other) = (
-                (pair[this], pair[other]) for pair in ends)
-            signed = c_this != 0
-            t = crossing_fraction(d_this[signed], d_other[signed]).astype(np.float32)
-            t[c_other[signed] == 0] = 1.0  # the boundary is on the near-zero neighbour
-            at = f_this[signed]
-            point = at + t * (f_other[signed] - at)
-            where = tuple(index[signed] for index in crossed)
-            gap = np.abs(point - p_pair[this][where])
-            t_pair[this][where] += 1.0 / np.maximum(gap, np.float32(DIST_EPS))
-    return total
+    h, w = classes.shape
+    frozen = as_complex(np.ascontiguousarray(decomposition.positions, dtype=np.float32)).ravel()
+    here, class_of, det_of = positions.ravel(), classes.ravel(), det.ravel()
+    total = np.zeros(h * w, np.float32)
+    for dy, dx in OFFSETS[:4]:  # (0, 1), (1, 0), (1, 1), (1, -1)
+        first = 1 if dx < 0 else 0  # the first column whose (dy, dx) neighbour exists
+        stop = w - max(dx, 0)
+        rows, cols = np.nonzero(classes[: h - dy, first:stop]
+                                != classes[dy:, first + dx : stop + dx])
+        k = rows * w + (cols + first)
+        n = k + (dy * w + dx)
+        for this, other in ((k, n), (n, k)):  # each end's boundary node, if the end is signed
+            signed = class_of[this] != 0
+            this, other = this[signed], other[signed]
+            t = crossing_fraction(det_of[this], det_of[other]).astype(np.float32)
+            t[class_of[other] == 0] = 1.0  # the boundary is on the near-zero neighbour
+            at = frozen[this]
+            point = at + t * (frozen[other] - at)
+            # indices are distinct within one direction and end: += cannot lose a term
+            total[this] += 1.0 / np.maximum(np.abs(point - here[this]), np.float32(DIST_EPS))
+    return total.reshape(h, w)
 
 
 def smooth_field(vectors: np.ndarray, sigma: float,
