@@ -173,8 +173,10 @@ def run_experiment(
             started = time.perf_counter()
             result = register(reference, matching, config, ground_truth=truth, progress=progress)
             for index, cycle in enumerate(result.cycles):
-                log.info("cycle %d: blur %d, %d iterations, stopped by %s", index, cycle.blur,
-                         cycle.iterations, cycle.stop_reason)
+                size = (f" on a mesh downsampled by {cycle.downsample}"
+                        if cycle.downsample > 1 else "")
+                log.info("cycle %d: blur %d%s, %d iterations, stopped by %s", index, cycle.blur,
+                         size, cycle.iterations, cycle.stop_reason)
             write_result(staging, result, log)
             log.info("done in %.2f s", time.perf_counter() - started)
         finally:
