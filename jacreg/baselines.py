@@ -214,6 +214,7 @@ def history_row(iteration: int, det: np.ndarray, mean_step: float,
         "sad": float(abs_det.sum()), "md": float(np.median(det)), "mad": float(np.median(abs_det)),
         "cost": float(abs_det.sum()), "mean_step": mean_step,
         "regions": label_regions(classes)[1], "crossings": count_crossings(classes),
+        "downsample": 1,
     }
 
 

@@ -109,7 +109,7 @@ def plot_curves(path: Path, history: Sequence[dict]) -> None:
     for ax in axes:
         for start in starts[1:]:
             ax.axvline(start, color="0.5", lw=0.8, ls="--")
-    factors = [row.get("downsample", 1) for row in history if row["iteration"] == 0]
+    factors = [row["downsample"] for row in history if row["iteration"] == 0]
     ends = [*starts[1:], total[-1]]
     for start, end, blur, factor in zip(starts, ends, blurs, factors, strict=True):
         axes[0].annotate(f"b={blur}", (start, 1), xycoords=("data", "axes fraction"),

@@ -19,7 +19,7 @@ import numpy as np
 from . import __version__
 from .config import OptimizeConfig, RunConfig, blur_schedule, resolve
 from .io import check_pair
-from .jacobian import evaluate, node_features, reference_fields
+from .jacobian import NodeFeatures, ReferenceFields, evaluate, node_features, reference_fields
 from .levels import (
     downsample,
     full_size_labels,
@@ -247,7 +247,7 @@ def run_schedule(
             )
             if first is None:
                 first = ((cycle.det_initial, cycle.decomposition_initial) if factor == 1
-                         else _full_size_state(pre, identity_positions(shape), config, blur))
+                         else _full_size_state(pre, identity_positions(shape), config, blur)[2:])
             ends.append(CycleEnd(
                 blur, resample_positions(cycle.positions, shape), cycle.records,
                 cycle.stop_reason, cycle.optimize_time_s,
@@ -266,10 +266,7 @@ def run_schedule(
             bar.close()
     det_final, last = cycle.det_final, cycle.decomposition_final
     if factor > 1:  # a schedule that ends blurred: the last state and fields at full size
-        fields = reference_fields(pre[0], cycle_settings(config, blur))
-        nodes = node_features(pre[1], cycle_settings(config, blur))
-        det_final, last = _full_size_state(pre, ends[-1].positions, config, blur,
-                                           fields=(fields, nodes))
+        fields, nodes, det_final, last = _full_size_state(pre, ends[-1].positions, config, blur)
         # the last cycle's classes and crossings as the full-size mesh has them
         ends[-1].classes, ends[-1].crossings = last.classes, crossing_points(last)
     return ScheduleOutcome(
@@ -280,17 +277,16 @@ def run_schedule(
 
 
 def _full_size_state(pre: tuple[np.ndarray, np.ndarray], positions: np.ndarray,
-                     config: RunConfig, blur: int, fields: tuple | None = None
-                     ) -> tuple[np.ndarray, Decomposition]:
-    """Determinant and decomposition of the full-size mesh at ``positions`` (blur ``blur``).
+                     config: RunConfig, blur: int
+                     ) -> tuple[ReferenceFields, NodeFeatures, np.ndarray, Decomposition]:
+    """Full-size fields, nodes, determinant and decomposition at ``positions`` (blur ``blur``).
 
     For the pictures and figures of a cycle that ran downsampled.
     """
     settings = cycle_settings(config, blur)
-    if fields is None:
-        fields = (reference_fields(pre[0], settings), node_features(pre[1], settings))
-    det = evaluate(*fields, positions, settings).det
-    return det, decompose(det, positions, settings.near_zero)
+    fields, nodes = reference_fields(pre[0], settings), node_features(pre[1], settings)
+    det = evaluate(fields, nodes, positions, settings).det
+    return fields, nodes, det, decompose(det, positions, settings.near_zero)
 
 
 def _objective_totals(outcome: ScheduleOutcome, positions: np.ndarray,

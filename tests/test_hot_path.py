@@ -34,6 +34,15 @@ def _jittered_mesh(shape, seed, jitter=0.2):
     return positions, rng.normal(0, 0.5, (*shape, 2)).astype(np.float32)
 
 
+def _mesh_neighbours(i, j, shape):
+    """The 8-neighbours of node (i, j) that lie in a mesh of ``shape`` (slow references)."""
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            n_i, n_j = i + di, j + dj
+            if (di, dj) != (0, 0) and 0 <= n_i < shape[0] and 0 <= n_j < shape[1]:
+                yield n_i, n_j
+
+
 def _at(plane, positions):
     """Bilinear samples of a float64 plane at (x, y) positions, border replicated."""
     coords = [positions[..., 1].astype(np.float64), positions[..., 0].astype(np.float64)]
@@ -113,18 +122,13 @@ def test_neighbour_average_matches_a_direct_loop_over_neighbours():
         {"regularization": {"distance": True, "information": False}})
     term = neighbour_term(step, positions, None, None, config, None)
     expected = np.zeros_like(term)
-    for i in range(shape[0]):  # the slow reference, on purpose
-        for j in range(shape[1]):
-            num, den = np.zeros(2), 0.0
-            for di in (-1, 0, 1):
-                for dj in (-1, 0, 1):
-                    n_i, n_j = i + di, j + dj
-                    if (di, dj) == (0, 0) or not (0 <= n_i < shape[0] and 0 <= n_j < shape[1]):
-                        continue
-                    weight = 1 / max(np.linalg.norm(positions[n_i, n_j] - positions[i, j]), 1e-3)
-                    num += weight * step[n_i, n_j]
-                    den += weight
-            expected[i, j] = num / den
+    for i, j in np.ndindex(shape):  # the slow reference, on purpose
+        num, den = np.zeros(2), 0.0
+        for n_i, n_j in _mesh_neighbours(i, j, shape):
+            weight = 1 / max(np.linalg.norm(positions[n_i, n_j] - positions[i, j]), 1e-3)
+            num += weight * step[n_i, n_j]
+            den += weight
+        expected[i, j] = num / den
     np.testing.assert_allclose(term, expected, rtol=1e-5, atol=1e-6)
 
 
@@ -153,25 +157,20 @@ def test_local_neighbour_average_matches_a_direct_loop_with_boundary_nodes(froze
                           Decomposition(classes, det, frozen))
     info = grad_norm / np.maximum(cost, max(config.damping, 1e-12))
     expected = np.zeros_like(term)
-    for i in range(shape[0]):  # the slow reference, on purpose
-        for j in range(shape[1]):
-            num, den = np.zeros(2), 0.0
-            for di in (-1, 0, 1):
-                for dj in (-1, 0, 1):
-                    n_i, n_j = i + di, j + dj
-                    if (di, dj) == (0, 0) or not (0 <= n_i < shape[0] and 0 <= n_j < shape[1]):
-                        continue
-                    if classes[n_i, n_j] == classes[i, j]:
-                        gap = np.linalg.norm(positions[n_i, n_j] - positions[i, j])
-                        weight = 1 / max(gap, 1e-3) + info[n_i, n_j]
-                        num += weight * step[n_i, n_j]
-                        den += weight
-                    elif classes[i, j] != 0:  # the boundary node between the two
-                        t = (1.0 if classes[n_i, n_j] == 0
-                             else crossing_fraction(det[i, j], det[n_i, n_j]))
-                        point = frozen[i, j] + t * (frozen[n_i, n_j] - frozen[i, j])
-                        den += 1 / max(np.linalg.norm(point - positions[i, j]), 1e-3)
-            expected[i, j] = num / den if den > 0 else 0.0
+    for i, j in np.ndindex(shape):  # the slow reference, on purpose
+        num, den = np.zeros(2), 0.0
+        for n_i, n_j in _mesh_neighbours(i, j, shape):
+            if classes[n_i, n_j] == classes[i, j]:
+                gap = np.linalg.norm(positions[n_i, n_j] - positions[i, j])
+                weight = 1 / max(gap, 1e-3) + info[n_i, n_j]
+                num += weight * step[n_i, n_j]
+                den += weight
+            elif classes[i, j] != 0:  # the boundary node between the two
+                t = (1.0 if classes[n_i, n_j] == 0
+                     else crossing_fraction(det[i, j], det[n_i, n_j]))
+                point = frozen[i, j] + t * (frozen[n_i, n_j] - frozen[i, j])
+                den += 1 / max(np.linalg.norm(point - positions[i, j]), 1e-3)
+        expected[i, j] = num / den if den > 0 else 0.0
     np.testing.assert_allclose(term, expected, rtol=2e-5, atol=1e-6)
 
 
