@@ -133,6 +133,9 @@ class StopConfig(_Section):
 class OutputConfig(_Section):
     folder: str | None = Field(None, description="Output folder (the CLI's -o wins).")
     snapshots: int = Field(0, ge=0, description="Save the mesh every N iterations (0 = off).")
+    pictures: Literal["all", "basic", "none"] = Field(
+        "all", description="Pictures drawn: all, basic or none (see the output folder list)."
+    )
 
 
 class RunConfig(_Section):

@@ -367,9 +367,7 @@ def plot_csp(
     from matplotlib.collections import LineCollection
     from matplotlib.colors import LogNorm
 
-    from . import plots  # selects the Agg backend before it imports pyplot
-
-    plt = plots.plt
+    from . import plots
 
     ref, mat = _check_pair(reference, matching)
     density, extent = continuous_scatterplot(ref, mat, bins=bins)
@@ -378,7 +376,8 @@ def plot_csp(
     h, w = ref.shape
     width = 0.9 if max(h, w) <= 64 else 0.6
 
-    fig, axes = plt.subplots(2, 3, figsize=(12.6, 8.4))
+    fig = plots.new_figure((12.6, 8.4))
+    axes = fig.subplots(2, 3)
     (ax_r, ax_m, ax_c), (ax_fr, ax_fm, ax_d) = axes
     images = [(ax_r, ref, "(a) reference"), (ax_m, mat, "(b) matching")]
     images += [(ax_fr, ref, "(d) feature lines over the reference"),

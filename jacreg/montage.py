@@ -18,15 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-import matplotlib
 import numpy as np
+from matplotlib.patches import Polygon, Rectangle
+from matplotlib.transforms import Affine2D
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.patches import Polygon, Rectangle  # noqa: E402
-from matplotlib.transforms import Affine2D  # noqa: E402
-
-from .plots import draw_mesh, grid_lines_every  # noqa: E402
+from .plots import draw_mesh, grid_lines_every, new_figure
 
 CELL = 0.95  # in: side of one picture
 GAP = 0.06  # in: space between cells
@@ -37,6 +33,12 @@ TITLE = 0.3  # in: height of the title line
 MARGIN = 0.08  # in: frame around everything
 FONT = 7.5
 GREY = "0.82"
+#: Widest table band (in); more columns wrap into further bands below.
+MAX_WIDTH = 16.0
+#: Longest side of the PNG (px); a taller table is drawn at a lower resolution.
+MAX_PIXELS = 8000
+#: Longest side (px) of a run's image kept for its cell.
+THUMB = 256
 
 
 @dataclass(frozen=True)
@@ -97,14 +99,16 @@ class Cell:
 class _Layout:
     """Where everything goes, in inches from the top-left corner of the figure."""
 
-    def __init__(self, rows: Axis, columns: Axis, side: int, title: bool):
+    def __init__(self, rows: Axis, columns: Axis, side: int, title: bool, offset: float = 0.0,
+                 first_column: int = 0):
         self.rows, self.columns = rows, columns
+        self.first_column = first_column  # index in the whole table of this band's column 0
         self.pitch_x = CELL + GAP
         self.pitch_y = CELL + CAPTION + GAP
         self.side_x = MARGIN
         self.labels_x = MARGIN + ((self.pitch_x + GAP) if side else 0.0)
         self.labels_width = LABEL * rows.levels
-        self.top = MARGIN + (TITLE if title else 0.0)
+        self.top = MARGIN + offset + (TITLE if title else 0.0)
         self.x0 = self.labels_x + self.labels_width  # left edge of the cells
         self.y0 = self.top + BAND * (columns.levels + (1 if rows.levels else 0))  # top edge
         table_bottom = self.y0 + len(rows) * self.pitch_y
@@ -153,8 +157,21 @@ def _row_header(ax, layout: _Layout) -> None:
 
 
 def _read_gray(path: Path) -> np.ndarray | None:
+    """A run's gray PNG on [0, 1], averaged down to at most :data:`THUMB` px per side.
+
+    A cell is about a hundred pixels wide; keeping every run's full-size image
+    until the figure is saved would cost the montage of a large sweep gigabytes.
+    """
     data = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
-    return None if data is None else data.astype(np.float64) / 255.0
+    return None if data is None else _thumbnail(data.astype(np.float32) / 255.0)
+
+
+def _thumbnail(image: np.ndarray) -> np.ndarray:
+    scale = THUMB / max(image.shape)
+    if scale >= 1:
+        return image
+    size = (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale)))
+    return cv2.resize(np.asarray(image, dtype=np.float32), size, interpolation=cv2.INTER_AREA)
 
 
 def _image(ax, image: np.ndarray, x: float, y: float) -> Polygon:
@@ -199,9 +216,10 @@ def _draw_mesh(ax, folder: Path, x: float, y: float, background: np.ndarray | No
         return False
     with np.load(nodes) as data:
         positions = data["final"]
+    shape = positions.shape[:2]  # the run's full-size pixel grid (the background may be smaller)
     frame = _image(ax, background, x, y)
-    draw_mesh(ax, positions, grid_lines_every(background.shape, 16), lw=0.35, clip_path=frame,
-              transform=_pixels_to_cell(ax, background.shape, x, y))
+    draw_mesh(ax, positions, grid_lines_every(shape, 16), lw=0.35, clip_path=frame,
+              transform=_pixels_to_cell(ax, shape, x, y))
     return True
 
 
@@ -211,7 +229,7 @@ def _cells(ax, layout: _Layout, cells: dict[tuple[int, int], Cell], kind: str,
     for row in range(len(layout.rows)):
         for column in range(len(layout.columns)):
             x, y = layout.cell(row, column)
-            cell = cells.get((row, column), Cell("missing"))
+            cell = cells.get((row, layout.first_column + column), Cell("missing"))
             if cell.status != "finished" or cell.folder is None:
                 _missing(ax, x, y, cell.status)
             elif not draw(ax, cell.folder, x, y, background):
@@ -266,18 +284,50 @@ def plot_montage(
     """
     if kind not in ("warped", "grid"):
         raise ValueError(f"kind must be 'warped' or 'grid', got {kind!r}")
-    layout = _Layout(rows, columns, len(side), title is not None)
-    fig = plt.figure(figsize=(layout.width, layout.height))
+    if background is not None:
+        background = _thumbnail(background)
+    side = [(name, _thumbnail(image), caption) for name, image, caption in side]
+    layouts = table_bands(rows, columns, len(side), title is not None)
+    width = max(layout.width for layout in layouts)
+    height = layouts[-1].height
+    fig = new_figure((width, height), dpi=dpi)
     ax = fig.add_axes((0, 0, 1, 1))  # one axes in inches from the top-left corner
     ax.set_axis_off()
     if title is not None:
-        _box(ax, MARGIN, MARGIN, layout.width - 2 * MARGIN, TITLE, title, align="left",
+        _box(ax, MARGIN, MARGIN, width - 2 * MARGIN, TITLE, title, align="left",
              fontweight="bold")
-    _column_header(ax, layout)
-    _row_header(ax, layout)
-    _cells(ax, layout, cells, kind, background)
-    _side(ax, layout, side)
-    ax.set_xlim(0, layout.width)
-    ax.set_ylim(layout.height, 0)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    for layout in layouts:
+        _column_header(ax, layout)
+        _row_header(ax, layout)
+        _cells(ax, layout, cells, kind, background)
+    _side(ax, layouts[0], side)
+    ax.set_xlim(0, width)
+    ax.set_ylim(height, 0)
+    fig.savefig(path, dpi=min(dpi, MAX_PIXELS / max(width, height)))
+
+
+def table_bands(rows: Axis, columns: Axis, side: int, title: bool,
+                max_width: float = MAX_WIDTH) -> list[_Layout]:
+    """The table cut into bands of columns stacked top to bottom, each at most ``max_width``.
+
+    Every band repeats the column header (of its own columns) and the row
+    labels; the side pictures stand beside the first band. Bands hold equal
+    numbers of columns (the last one fewer), at least one.
+    """
+    probe = _Layout(rows, columns, side, title)
+    fits = max(1, int((max_width - probe.x0 - MARGIN + GAP) // probe.pitch_x))
+    count = len(columns)
+    bands = int(np.ceil(count / fits))
+    per_band = int(np.ceil(count / bands))
+    layouts: list[_Layout] = []
+    offset = 0.0
+    for first in range(0, count, per_band):
+        part = Axis(columns.names, columns.entries[first:first + per_band])
+        layout = _Layout(rows, part, side if not layouts else 0, title and not layouts,
+                         offset, first)
+        # later bands keep the first band's left edge, so their columns line up
+        layout.labels_x, layout.x0 = probe.labels_x, probe.x0
+        layout.width = probe.x0 + len(part) * probe.pitch_x + MARGIN
+        layouts.append(layout)
+        offset = layout.height - MARGIN
+    return layouts
