@@ -19,6 +19,7 @@ from jacreg.optimize import identity_positions
 from jacreg.render import Rendering
 from jacreg.run import run_experiment, write_pictures
 from jacreg.schedule import CycleSummary, RegistrationResult, as_config
+from jacreg.sizing import estimate_run, warn_if_slow
 
 from .conftest import FAST, sample_paths
 
@@ -232,7 +233,7 @@ def test_picture_stage_of_a_2048_px_run_stays_within_a_memory_bound(tmp_path):
     assert png_size(tmp_path / "warped.png") == (2048, 2048)
 
 
-# --- montage ------------------------------------------------------------------------
+# --- montage and sizing --------------------------------------------------------------------
 
 
 def test_montage_of_a_100_point_grid_wraps_into_bounded_bands(tmp_path):
@@ -246,6 +247,17 @@ def test_montage_of_a_100_point_grid_wraps_into_bounded_bands(tmp_path):
     plot_montage(path, rows, columns, {(0, i): Cell("failed") for i in range(100)}, title="t")
     width, height = png_size(path)
     assert width <= MAX_WIDTH * 100 + 1 and height < width * 2
+
+
+def test_estimate_grows_with_the_pixels_and_warns_once_for_a_large_pair():
+    config = as_config({})
+    small, large = estimate_run((256, 256), config), estimate_run((1024, 1024), config)
+    assert large.node_iterations == 16 * small.node_iterations
+    assert small.seconds < large.seconds <= large.seconds_at_most
+    assert warn_if_slow((64, 64), config) is None
+    with pytest.warns(UserWarning, match="will take about") as caught:
+        assert warn_if_slow((4096, 4096), config).seconds > 60
+    assert len(caught) == 1
 
 
 def test_importing_jacreg_leaves_the_pyplot_backend_alone():
