@@ -94,6 +94,11 @@ class RegularizationConfig(_Section):
     spring_stiffness: float = Field(
         0.5, ge=0, le=1, description="Spring kind: pull toward the neighbours' mean offset."
     )
+    information_unit: Literal["unit", "8-bit"] = Field(
+        "unit",
+        description="Intensity unit of the information weight |gM_n|/|d_n|: the [0, 1] "
+        "scale, or 8-bit 0..255 as in the thesis (1/255 of it).",
+    )
 
 
 class OptimizeConfig(_Section):
@@ -122,6 +127,14 @@ class OptimizeConfig(_Section):
     )
     fold_guard: bool = Field(True, description="Shorten steps that would flip a mesh triangle.")
     regularization: RegularizationConfig = Field(default_factory=RegularizationConfig)
+    gradient: Literal["central", "forward"] = Field(
+        "central",
+        description="Image gradients: central differences, or forward ones (zero on the "
+        "last row and column) as in the thesis.",
+    )
+    keep_inside: bool = Field(
+        True, description="Keep nodes within a margin of the image (a tenth of a side, >= 2 px)."
+    )
 
 
 class StopConfig(_Section):
@@ -155,12 +168,16 @@ class RunConfig(_Section):
 
 #: Settings layered under a config file by ``preset:``.
 PRESETS: dict[str, dict[str, Any]] = {
-    # The thesis's chapter-5 settings: K 0.2 on the 8-bit scale, 32 blur passes with
-    # multi-scale, the 8-neighbour weighted average with both weights, no fold guard,
-    # and a node per pixel in every cycle (no downsampled cycles).
+    # The thesis's chapter-5 settings: ITK's relative Perona-Malik conductance 0.2
+    # (K_eff = sqrt(2) 0.2 x the RMS gradient, exponential edge stop, ITK's stable 2-D
+    # time step 0.125), 32 blur passes with multi-scale, forward-difference gradients,
+    # the 8-neighbour weighted average with both weights (the information weight in
+    # 8-bit units), no fold guard, nodes free to leave the image, and a node per pixel
+    # in every cycle (no downsampled cycles).
     "thesis": {
         "preprocess": {
-            "perona_malik": {"conductance": 0.2, "conductance_scale": "absolute"},
+            "perona_malik": {"conductance": 0.2, "conductance_scale": "relative",
+                             "dt": 0.125, "function": "exponential"},
             "blur": {"count": 32},
         },
         "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False},
@@ -173,6 +190,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             "intensity_weight": 0.0,
             "adaptive_step": False,
             "fold_guard": False,
+            "near_zero": 1e-9,
+            "gradient": "forward",
+            "keep_inside": False,
             "regularization": {
                 "kind": "neighbour-average",
                 "weight": 1.0,
@@ -181,6 +201,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "fluid_sigma": 0.0,
                 "elastic_sigma": 0.0,
                 "scale_with_blur": False,
+                "information_unit": "8-bit",
             },
         },
     },

@@ -9,8 +9,10 @@ per cycle at the node's original pixel. The same machinery evaluates the two
 alternatives of METHOD section 9: the determinant of edge-normalised gradients
 and the normalised-gradient-field cost ``1 - cos_eps^2``.
 
-Gradients are central differences (``numpy.gradient``) in per-pixel units; the
-derivatives of the reference's gradient field are central differences of it.
+Gradients are central differences (``numpy.gradient``) in per-pixel units, or
+forward differences with ``optimize.gradient: forward`` (the thesis preset); the
+derivatives of the reference's gradient field are central differences of it
+either way.
 Interpolation is ``cv2.remap`` (bilinear, border replicated) of four-channel
 stacks: for 1, 3 and 4 channels OpenCV interpolates float maps in floating point
 (for 2 or 6 channels it would round the sub-pixel weights to 1/32 px).
@@ -30,9 +32,30 @@ from .config import OptimizeConfig
 DETERMINANT_OBJECTIVES = ("determinant", "normalized-determinant")
 
 
-def image_gradient(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Central-difference gradient ``(I_x, I_y)`` in intensity per pixel (one-sided at borders)."""
-    grad_y, grad_x = np.gradient(np.asarray(image, dtype=np.float64))
+def image_gradient(image: np.ndarray, scheme: str = "central") -> tuple[np.ndarray, np.ndarray]:
+    """Gradient ``(I_x, I_y)`` in intensity per pixel.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+        Gray image.
+    scheme : {'central', 'forward'}
+        ``'central'``: central differences, one-sided at the border (``numpy.gradient``).
+        ``'forward'``: ``I(x + 1) - I(x)``, zero on the last column (``I_x``) and the
+        last row (``I_y``), where the forward neighbour is missing; the thesis's
+        gradients, which reach ``255 sqrt(2)`` on 8-bit images (METHOD section 2).
+
+    Returns
+    -------
+    grad_x, grad_y : ndarray, shape (H, W), float64
+    """
+    image = np.asarray(image, dtype=np.float64)
+    if scheme == "forward":
+        grad_x, grad_y = np.zeros_like(image), np.zeros_like(image)
+        np.subtract(image[:, 1:], image[:, :-1], out=grad_x[:, :-1])
+        np.subtract(image[1:], image[:-1], out=grad_y[:-1])
+        return grad_x, grad_y
+    grad_y, grad_x = np.gradient(image)
     return grad_x, grad_y
 
 
@@ -107,7 +130,7 @@ def objective_gradient(
     ``G`` is the raw gradient for the thesis's determinant, the edge-normalised
     one for the normalised determinant and the NGF cost.
     """
-    raw_x, raw_y = image_gradient(image)
+    raw_x, raw_y = image_gradient(image, config.gradient)
     if config.objective == "determinant":
         return raw_x, raw_y, raw_x, raw_y
     return (raw_x, raw_y, *edge_normalize(raw_x, raw_y, config.edge_eps))
@@ -132,9 +155,21 @@ def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> Reference
     return ReferenceFields(values, jacobian)
 
 
+#: ``w_info = |gM| / |d|`` in 8-bit units relative to the [0, 1] scale: ``|gM|`` grows
+#: by 255 and the determinant by ``255^2``, so the weight shrinks by 255.
+EIGHT_BIT_INFORMATION = 1.0 / 255.0
+
+
 def node_features(matching: np.ndarray, config: OptimizeConfig,
                   information_scale: float = 1.0) -> NodeFeatures:
-    """Read every node's matching gradient (and intensity) at its original pixel."""
+    """Read every node's matching gradient (and intensity) at its original pixel.
+
+    ``information_scale`` is the level's factor on ``w_info`` (:mod:`jacreg.levels`);
+    with ``regularization.information_unit: 8-bit`` (the thesis preset) it is
+    multiplied by :data:`EIGHT_BIT_INFORMATION`, so ``w_info`` is the thesis's.
+    """
+    if config.regularization.information_unit == "8-bit":
+        information_scale = information_scale * EIGHT_BIT_INFORMATION
     mat_x, mat_y, m_x, m_y = objective_gradient(matching, config)
     return NodeFeatures(
         m_x=m_x.astype(np.float32),

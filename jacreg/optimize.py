@@ -480,8 +480,8 @@ def node_velocity(
     """The velocity ``v = g + lambda r`` of every node for one iteration.
 
     Then, as configured: Gaussian smoothing of the velocity (fluid) and of the
-    resulting displacement (elastic); nodes are kept near the image; the fold
-    guard. ``decomposition`` is None in global mode; otherwise neighbours across
+    resulting displacement (elastic); nodes are kept near the image (``keep_inside``);
+    the fold guard. ``decomposition`` is None in global mode; otherwise neighbours across
     the nullset are decoupled.
     ``step`` is the nodes' own steps ``g`` if the caller computed them already.
     """
@@ -503,7 +503,9 @@ def node_velocity(
         shift_by_identity(target, 1)
     else:
         target = np.add(velocity, positions, out=velocity)
-    velocity = np.subtract(_clip_inside(target), positions, out=target)
+    if config.keep_inside:
+        target = _clip_inside(target)
+    velocity = np.subtract(target, positions, out=target)
     if config.fold_guard:
         velocity = fold_guard(positions, velocity)
     return velocity

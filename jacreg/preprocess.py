@@ -15,6 +15,32 @@ def _edge_stop(magnitude: np.ndarray, conductance: float, function: str) -> np.n
     return 1.0 / (1.0 + ratio_sq)
 
 
+def relative_conductance(padded: np.ndarray, conductance: float) -> float:
+    """ITK's effective conductance ``K_eff = sqrt(2) C rms`` of the image inside ``padded``.
+
+    Parameters
+    ----------
+    padded : ndarray, shape (H + 2, W + 2)
+        The current image with a one-pixel replicated border (ITK's zero-flux
+        Neumann condition).
+    conductance : float
+        ITK's conductance parameter ``C`` (the thesis's "conductance 0.2").
+
+    Returns
+    -------
+    float
+        ``K_eff``, so that ``exp(-(s/K_eff)^2) = exp(-s^2 / (2 C^2 rms^2))``, the
+        exponent of ITK's GradientNDAnisotropicDiffusionFunction. ``rms`` is the root
+        mean square over all pixels of the central-difference gradient, with the
+        border replicated (so one half-step at the border, not numpy's one-sided one),
+        as ITK's ``CalculateAverageGradientMagnitudeSquared``.
+    """
+    grad_x = 0.5 * (padded[1:-1, 2:] - padded[1:-1, :-2])
+    grad_y = 0.5 * (padded[2:, 1:-1] - padded[:-2, 1:-1])
+    mean_square = float(np.mean(grad_x * grad_x + grad_y * grad_y))
+    return float(np.sqrt(2.0 * mean_square)) * conductance
+
+
 def perona_malik(
     image: np.ndarray,
     *,
@@ -35,8 +61,9 @@ def perona_malik(
     conductance : float
         ``K`` of the edge-stopping function ``g``. With ``conductance_scale='absolute'``
         it is an intensity step per pixel (0.2 keeps steps above about 0.2 as edges);
-        with ``'relative'`` it multiplies the RMS gradient of the current image,
-        recomputed each iteration, as ITK's GradientAnisotropicDiffusion does.
+        with ``'relative'`` it is ITK's conductance parameter ``C``: the function uses
+        ``K_eff = sqrt(2) C rms`` (:func:`relative_conductance`), recomputed each
+        iteration, as ITK's GradientAnisotropicDiffusionImageFilter does.
     dt : float
         Time step, at most 0.25 for stability of the 4-neighbour scheme.
     function : {'exponential', 'rational'}
@@ -64,9 +91,9 @@ def perona_malik(
         )
         k = conductance
         if conductance_scale == "relative":
-            gy, gx = np.gradient(out)
-            rms = float(np.sqrt(np.mean(gx * gx + gy * gy)))
-            k = conductance * rms if rms > 0 else conductance
+            k = relative_conductance(padded, conductance)
+            if k == 0:  # a constant image: ITK leaves it as it is
+                break
         flux = sum(_edge_stop(np.abs(d), k, function) * d for d in diffs)
         out += dt * flux
     return out

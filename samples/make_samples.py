@@ -82,6 +82,12 @@ ELASTIC_ITERATIONS = 30
 PLATEAU_VALUE = 0.0
 """Constant (black) value of the plateau around the template."""
 
+PHOTO_NAME = "grace_hopper.jpg"
+"""Photograph that matplotlib ships as sample data (``matplotlib.cbook.get_sample_data``)."""
+
+PHOTO_CROP = (150, 100, 240)
+"""Face crop of the photograph: left column, top row and side, in the photo's pixels."""
+
 # Modified ("Toft") Shepp-Logan phantom, coordinates with y pointing *up*:
 # intensity, semi-axis a, semi-axis b, centre x0, centre y0, angle (degrees).
 SHEPP_LOGAN_ELLIPSES = np.array(
@@ -126,6 +132,8 @@ DESCRIPTIONS = {
     "(4 tapered Gaussian bumps, max 2 px at 32 px, scaled with size/32).",
     "template_shift": "Structured template blob on a flat black plateau; "
     "matching shifted by (2, 1) px at 32 px, scaled with size/32.",
+    "photo_translation": "Textured photograph (face crop of matplotlib's grace_hopper.jpg); "
+    "matching translated by (1.5, -1.0) px at 32 px, scaled with size/32.",
 }
 
 PAIRS = tuple(DESCRIPTIONS)
@@ -305,6 +313,56 @@ def template(x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
     return np.clip(value, 0.0, 255.0)
 
 
+def photo_gray() -> np.ndarray:
+    """The sample photograph in gray, float32 on the 0..255 scale.
+
+    Read from matplotlib's bundled sample data (no download), decoded by
+    OpenCV and converted to gray with OpenCV's BT.601 weights.
+    """
+    from matplotlib import cbook  # only this pair needs matplotlib
+
+    path = cbook.get_sample_data(PHOTO_NAME, asfileobj=False)
+    colour = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if colour is None:
+        raise OSError(f"could not read matplotlib's sample photograph {path}")
+    return cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY).astype(np.float32)
+
+
+def photo(x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
+    """Face crop of the sample photograph at continuous pixel coordinates.
+
+    Parameters
+    ----------
+    x, y : ndarray
+        Column and row coordinates (pixel centres at integers); the image of
+        side ``size`` covers the square ``PHOTO_CROP``. Coordinates outside it
+        read the photograph around the crop, so shifted content is real.
+    size : int
+        Image side.
+
+    Returns
+    -------
+    ndarray, float64
+        Intensity in 0..255, bilinear in the photograph after a Gaussian
+        prefilter of one supersample spacing (against aliasing at small sizes).
+    """
+    left, top, side = PHOTO_CROP
+    scale = side / size  # photo pixels per image pixel
+    source = photo_gray()
+    sigma = scale / SUPERSAMPLING
+    if sigma > 0.5:
+        source = cv2.GaussianBlur(source, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
+    shape = np.broadcast(x, y).shape
+    map_x = (left + (np.asarray(x) + 0.5) * scale - 0.5).astype(np.float32)
+    map_y = (top + (np.asarray(y) + 0.5) * scale - 0.5).astype(np.float32)
+    # remap takes 2-D maps: flatten whatever trailing sample axis there is
+    flat_x = np.broadcast_to(map_x, shape).reshape(shape[0], -1)
+    flat_y = np.broadcast_to(map_y, shape).reshape(shape[0], -1)
+    values = cv2.remap(source, flat_x, flat_y, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REFLECT)
+    return values.reshape(shape).astype(np.float64)
+
+
 # ---------------------------------------------------------------------------
 # Transforms (pixel coordinates -> pixel coordinates)
 # ---------------------------------------------------------------------------
@@ -459,6 +517,8 @@ def pair_definition(name: str, size: int) -> tuple[Image, tuple[Transform, Trans
         return phantom, elastic(size)
     if name == "template_shift":
         return template, translation(TEMPLATE_SHIFT_PX, size)
+    if name == "photo_translation":
+        return photo, translation(TRANSLATION_PX, size)
     raise ValueError(f"unknown pair {name!r}; expected one of {PAIRS}")
 
 
