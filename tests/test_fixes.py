@@ -42,7 +42,8 @@ def test_ngf_cost_keeps_edge_nodes_off_the_plateau():
 def test_nodes_stay_near_the_image():
     reference, matching = _plateau_pair()
     result = jacreg.register(reference, matching, {"preset": "thesis",
-                                                   "optimize.objective": "normalized-determinant"})
+                                                   "optimize.objective": "normalized-determinant",
+                                                   "optimize.keep_inside": True})
     # within the margin of a tenth of the side (3.2 px here)
     assert result.final.min() >= -3.2 and result.final.max() <= 31 + 3.2
 

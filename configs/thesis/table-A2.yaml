@@ -1,11 +1,11 @@
 # Table A.2: as A.1, but only the matching image is blurred (the reference keeps its
-# detail). Phantom translation pair in place of the thesis's photo.
+# detail). The 32 px face photo pair (photo_translation) in place of the thesis's Lenna.
 # Sweep: the thesis's 3 x 2 x 4 grid (mode x multi-scale x Perona-Malik iterations), 24 runs.
 # Run with: jacreg sweep configs/thesis/table-A2.yaml -o out/table-A2
 preset: thesis
-reference: ../../samples/32/translation/reference.png
-matching: ../../samples/32/translation/matching.png
-ground_truth: ../../samples/32/translation/field.npy
+reference: ../../samples/32/photo_translation/reference.png
+matching: ../../samples/32/photo_translation/matching.png
+ground_truth: ../../samples/32/photo_translation/field.npy
 preprocess:
   perona_malik:
     conductance: 0.2
