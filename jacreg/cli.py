@@ -53,10 +53,13 @@ set_option = click.option(
     help="Override a config key, e.g. --set optimize.step=0.25 (repeatable).",
 )
 output_option = click.option(
-    "-o", "--output", type=click.Path(file_okay=False, path_type=Path),
+    "-o", "--output", type=click.Path(path_type=Path),  # a file: refused in one line by jacreg
     help="Output folder (default: output.folder of the config, else out/<config name>).",
 )
-force_option = click.option("--force", is_flag=True, help="Replace an existing output folder.")
+force_option = click.option(
+    "--force", is_flag=True,
+    help="Replace an existing output folder that jacreg wrote and that holds nothing else.",
+)
 quiet_option = click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 
 

@@ -27,6 +27,15 @@ class OutputExistsError(UsageError):
     """The output folder exists and ``--force`` was not given."""
 
 
+class OutputFolderError(UsageError):
+    """The output folder is one jacreg never writes into (the current or home folder, one
+    holding the inputs, ...) or cannot use (read-only, no permission)."""
+
+
+class OutputInUseError(UsageError):
+    """Another jacreg process is writing the same output folder."""
+
+
 class MissingExtraError(UsageError):
     """An optional dependency is needed for the requested feature."""
 

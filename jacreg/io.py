@@ -1,21 +1,16 @@
-"""Reading images and writing output folders safely."""
+"""Reading images and writing single output files (folders: :mod:`jacreg.outputs`)."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import shutil
 import sys
-import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from .errors import ImageError, OutputExistsError
+from .errors import ImageError
 
 MIN_SIDE = 4
 
@@ -130,39 +125,3 @@ def write_png(path: Path, image: np.ndarray) -> None:
 def write_json(path: Path, data: dict[str, Any]) -> None:
     """Write JSON with sorted-free, indented layout."""
     path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-
-
-def check_output_folder(folder: Path, force: bool) -> None:
-    """Refuse an existing non-empty folder unless ``force``."""
-    if folder.exists() and not force and (not folder.is_dir() or any(folder.iterdir())):
-        raise OutputExistsError(f"output folder exists: {folder} (use --force to replace it)")
-
-
-@contextlib.contextmanager
-def staged_folder(folder: Path, force: bool = False) -> Iterator[Path]:
-    """Write into a temporary sibling folder and move it to ``folder`` on success.
-
-    A run that fails or is interrupted leaves only the hidden temporary folder's
-    removal behind, never a folder that looks complete. With ``force`` an
-    existing ``folder`` is replaced only once the new one is complete.
-    """
-    folder = Path(folder)
-    check_output_folder(folder, force)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.partial-", dir=folder.parent))
-    # mkdtemp makes a private (0700) folder; give the result the usual permissions
-    umask = os.umask(0)
-    os.umask(umask)
-    staging.chmod(0o777 & ~umask)
-    try:
-        yield staging
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    if folder.exists():
-        trash = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old-", dir=folder.parent))
-        os.replace(folder, trash / folder.name)
-        os.replace(staging, folder)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(staging, folder)

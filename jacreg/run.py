@@ -13,8 +13,9 @@ import numpy as np
 from . import __version__
 from .config import RunConfig, dump_yaml, load_config
 from .errors import ConfigError
-from .io import check_pair, read_field, read_image, staged_folder, write_json, write_png
+from .io import check_pair, read_field, read_image, write_json, write_png
 from .nullset import crossing_points, label_regions, sign_classes
+from .outputs import staged_folder
 from .plots import (
     checkerboard,
     difference_image,
@@ -147,7 +148,8 @@ def run_experiment(
     overrides : list of str
         ``key.path=value`` settings applied over the file.
     force : bool
-        Replace an existing output folder (only once the new one is complete).
+        Replace an existing run folder jacreg wrote (only once the new one is complete);
+        see :mod:`jacreg.outputs` for the folders that are never replaced.
     progress : bool
         Show a progress bar on stderr.
 
@@ -155,14 +157,17 @@ def run_experiment(
     -------
     (Path, RegistrationResult)
     """
+    inputs: list[str | Path] = []  # never inside the output folder
     if isinstance(config, RunConfig):
         config_path = Path("config.yaml")
     else:
         config_path = Path(config)
         config = load_config(config_path, overrides)
+        inputs.append(config_path)
     folder = Path(output) if output is not None else default_output(config_path, config)
     reference, matching, truth = load_inputs(config)
-    with staged_folder(folder, force=force) as staging:
+    inputs += [p for p in (config.reference, config.matching, config.ground_truth) if p]
+    with staged_folder(folder, force=force, inputs=inputs) as staging:
         log, handler = _logger(staging / "run.log")
         try:
             log.info("jacreg %s on Python %s (%s)", __version__, platform.python_version(),

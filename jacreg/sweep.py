@@ -56,7 +56,11 @@ A sweep run into a folder holding a ``sweep.yaml`` of the same sweep (the same m
 missing and stale points are run. Any other non-empty folder is refused with
 :class:`~jacreg.errors.OutputExistsError`. With ``force=True`` every grid point is run again
 (each run folder is replaced once its new version is complete) and ``sweep.yaml``, the summary
-and the montages are rewritten; nothing else in the folder is removed.
+and the montages are rewritten; nothing else in the folder is removed. ``force`` is allowed only
+into a folder stamped as a jacreg sweep (``.jacreg``) that holds nothing but what a sweep writes
+(:mod:`jacreg.outputs`); the current, home or root folder and a folder holding the config or an
+input image are refused whatever ``force`` says. The folder is locked for the whole sweep: a
+second sweep into it is refused with :class:`~jacreg.errors.OutputInUseError`.
 
 Execution
 ---------
@@ -82,7 +86,6 @@ import json
 import multiprocessing
 import os
 import re
-import shutil
 import signal
 import sys
 import traceback
@@ -102,6 +105,16 @@ from .errors import ConfigError, JacregError, MissingExtraError, OutputExistsErr
 from .io import read_image
 from .metrics import ncc
 from .montage import Axis, Cell, plot_montage
+from .outputs import (
+    folder_lock,
+    refuse_protected,
+    remove_stale_lock,
+    remove_stale_staging,
+    replace_refusal,
+    reported_os_errors,
+    stamp_kind,
+    write_stamp,
+)
 from .run import run_experiment
 
 #: Metrics of ``metrics.json`` copied into every row of ``summary.csv``.
@@ -587,34 +600,58 @@ def _same_sweep(marker: Path, raw: dict[str, Any]) -> bool:
     return _without_table(stored) == _without_table(raw)
 
 
-def prepare_folder(folder: Path, sweep: Sweep, force: bool) -> None:
-    """Create or check the sweep's output folder and write ``sweep.yaml``.
+def _refuse_existing(folder: Path, sweep: Sweep, force: bool) -> None:
+    """Refuse a non-empty ``folder`` a sweep may neither resume nor (with ``force``) rerun into."""
+    marker = folder / "sweep.yaml"
+    why = replace_refusal(folder, "sweep")
+    if force:
+        if why is not None:
+            raise OutputExistsError(f"output folder exists: {folder}, and --force cannot run "
+                                    f"the sweep into it: {why}; choose another folder")
+        return
+    hint = "; use --force to rerun every grid point into it" if why is None else (
+        f"; --force cannot run the sweep into it either: {why}")
+    kind = stamp_kind(folder)
+    if kind not in (None, "sweep"):
+        raise OutputExistsError(f"output folder {folder} holds a jacreg {kind}, not a sweep; "
+                                "choose another folder")
+    if not marker.is_file():
+        raise OutputExistsError(f"output folder exists and holds no sweep: {folder}{hint}")
+    if not _same_sweep(marker, sweep.raw):
+        raise OutputExistsError(f"output folder {folder} holds a different sweep "
+                                f"(its sweep.yaml differs){hint}")
+
+
+def prepare_folder(folder: Path, sweep: Sweep, force: bool, *,
+                   inputs: Sequence[str | Path] = ()) -> None:
+    """Create or check the sweep's output folder; write ``sweep.yaml`` and the stamp.
 
     Raises
     ------
+    OutputFolderError
+        For a folder never used (the current or home folder, one holding ``inputs``, ...).
     OutputExistsError
-        If ``folder`` is a file, or a non-empty folder of no or another sweep and not ``force``.
+        If ``folder`` is not a folder, or a non-empty folder of no or another sweep and not
+        ``force``, or (with ``force``) a folder jacreg may not rerun a sweep into.
     """
+    refuse_protected(folder, inputs)
     if folder.exists() and not folder.is_dir():
-        raise OutputExistsError(f"output path exists and is not a folder: {folder}")
-    marker = folder / "sweep.yaml"
-    if not force and folder.is_dir() and any(folder.iterdir()):
-        if not marker.is_file():
-            raise OutputExistsError(f"output folder exists and holds no sweep: {folder} "
-                                    "(use --force to run the sweep into it)")
-        if not _same_sweep(marker, sweep.raw):
-            raise OutputExistsError(f"output folder {folder} holds a different sweep "
-                                    "(its sweep.yaml differs; use --force to rerun every "
-                                    "grid point into it)")
+        raise OutputExistsError(f"output path exists and is not a folder: {folder}; "
+                                "choose another path (jacreg never removes it)")
+    if folder.is_dir() and any(folder.iterdir()):
+        _refuse_existing(folder, sweep, force)
     folder.mkdir(parents=True, exist_ok=True)
-    _write_atomic(marker, yaml.safe_dump(sweep.raw, sort_keys=False, allow_unicode=True))
+    if stamp_kind(folder) != "sweep":
+        write_stamp(folder, "sweep")
+    _write_atomic(folder / "sweep.yaml",
+                  yaml.safe_dump(sweep.raw, sort_keys=False, allow_unicode=True))
 
 
 def _remove_partials(folder: Path, points: Sequence[GridPoint]) -> None:
-    """Remove half-written run folders left by stopped workers."""
+    """Remove half-written run folders and lock files left by stopped (dead) workers."""
     for point in points:
-        for partial in folder.glob(f".{point.run_id}.partial-*"):
-            shutil.rmtree(partial, ignore_errors=True)
+        remove_stale_staging(folder / point.run_id)
+        remove_stale_lock(folder / point.run_id)
 
 
 def _record_error(folder: Path, run_id: str, outcome: dict[str, Any]) -> None:
@@ -723,6 +760,18 @@ def default_folder(sweep: Sweep) -> Path:
     return Path("out") / sweep.path.stem
 
 
+def _inputs(sweep: Sweep, points: Sequence[GridPoint]) -> list[str | Path]:
+    """The config file and every image a grid point reads: never inside the output folder."""
+    inputs: list[str | Path] = [sweep.path]
+    for point in points:
+        try:
+            config = resolve_point(sweep, point, Path("."))
+        except ConfigError:  # recorded as the point's failure later
+            continue
+        inputs += [config[k] for k in ("reference", "matching", "ground_truth") if config.get(k)]
+    return inputs
+
+
 def _plan(sweep: Sweep, points: Sequence[GridPoint], folder: Path, force: bool):
     """Resolve every point; return the tasks to run, every point's outcome so far, the configs."""
     tasks, outcomes, configs = [], {}, []
@@ -791,7 +840,8 @@ def run_sweep(
     scheduler : str, optional
         Address of a Dask distributed scheduler (``tcp://host:port``) to send the runs to.
     force : bool
-        Rerun every grid point, also into a folder of no or another sweep.
+        Rerun every grid point, also into a jacreg folder of another sweep (never into one
+        holding anything a sweep does not write).
     progress : bool
         A progress bar over runs and a closing line on stderr.
 
@@ -801,39 +851,55 @@ def run_sweep(
 
     Raises
     ------
-    ConfigError, OutputExistsError, MissingExtraError, UsageError
+    ConfigError, OutputExistsError, OutputFolderError, OutputInUseError, MissingExtraError,
+    UsageError
         Before any run starts. A grid point's own failure is only recorded.
+    RunError
+        For an ``OSError`` writing the folder (one line naming the path and the reason).
     KeyboardInterrupt
         After the summary of what finished is written.
     """
     sweep = load_sweep(config_path)
     points = grid_points(sweep)
     folder = Path(output) if output is not None else default_folder(sweep)
+    inputs = _inputs(sweep, points)
+    refuse_protected(folder, inputs)
     client = connect(scheduler) if scheduler else None
     try:
-        prepare_folder(folder, sweep, force)
-        absolute = folder.absolute()
-        _remove_partials(absolute, points)
-        tasks, outcomes, configs = _plan(sweep, points, absolute, force)
-        for point in points:
-            if outcomes[point.run_id]["status"] != "pending":
-                _record_error(absolute, point.run_id, outcomes[point.run_id])
-        write_summary(folder, sweep, summary_rows(sweep, points, outcomes))
-        with _progress_bar(progress, len(points), len(points) - len(tasks)) as bar:
-            _execute(absolute, sweep, points, tasks, outcomes, _runner(tasks, jobs, client), bar)
+        with reported_os_errors(folder):
+            folder.parent.mkdir(parents=True, exist_ok=True)
+            with folder_lock(folder):
+                result = _sweep_locked(sweep, points, folder, inputs, force, progress,
+                                       lambda tasks: _runner(tasks, jobs, client))
     finally:
         if client is not None:
             client.close()
+    if progress:
+        print(f"{folder}: {len(points)} runs ({len(result.ran)} run now, {len(result.reused)} "
+              f"reused, {len(result.failed)} failed); summary.csv, montage.png", file=sys.stderr)
+    return result
+
+
+def _sweep_locked(sweep: Sweep, points: Sequence[GridPoint], folder: Path,
+                  inputs: Sequence[str | Path], force: bool, progress: bool,
+                  runner) -> SweepResult:
+    """:func:`run_sweep` once the folder is locked: prepare, run the tasks, summarise."""
+    prepare_folder(folder, sweep, force, inputs=inputs)
+    absolute = folder.absolute()
+    _remove_partials(absolute, points)
+    tasks, outcomes, configs = _plan(sweep, points, absolute, force)
+    for point in points:
+        if outcomes[point.run_id]["status"] != "pending":
+            _record_error(absolute, point.run_id, outcomes[point.run_id])
+    write_summary(folder, sweep, summary_rows(sweep, points, outcomes))
+    with _progress_bar(progress, len(points), len(points) - len(tasks)) as bar:
+        _execute(absolute, sweep, points, tasks, outcomes, runner(tasks), bar)
     rows = summary_rows(sweep, points, outcomes)
     write_summary(folder, sweep, rows)
     write_montages(folder, sweep, points, rows, configs)
-    result = SweepResult(
+    return SweepResult(
         folder, rows,
         ran=[t.point.run_id for t in tasks if outcomes[t.point.run_id]["status"] == "finished"],
         reused=[p.run_id for p in points if outcomes[p.run_id].get("reused")],
         failed=[p.run_id for p in points if outcomes[p.run_id]["status"] == "failed"],
     )
-    if progress:
-        print(f"{folder}: {len(points)} runs ({len(result.ran)} run now, {len(result.reused)} "
-              f"reused, {len(result.failed)} failed); summary.csv, montage.png", file=sys.stderr)
-    return result

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from jacreg.errors import ImageError
-from jacreg.io import check_pair, read_image, staged_folder
+from jacreg.io import check_pair, read_image
+from jacreg.outputs import staged_folder
 
 
 def test_8_and_16_bit_and_float_scale_to_unit(tmp_path):

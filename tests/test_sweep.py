@@ -249,15 +249,19 @@ def test_output_folder_rules(tmp_path):
     (other / "notes.txt").write_text("mine")
     with pytest.raises(OutputExistsError, match="holds no sweep"):
         sweep.prepare_folder(other, parsed, force=False)
-    sweep.prepare_folder(other, parsed, force=True)
-    assert (other / "notes.txt").read_text() == "mine"  # --force removes nothing
+    with pytest.raises(OutputExistsError, match="not written by jacreg"):
+        sweep.prepare_folder(other, parsed, force=True)  # --force only into jacreg's own
+    assert sorted(p.name for p in other.iterdir()) == ["notes.txt"]
+    mine = tmp_path / "mine"
+    sweep.prepare_folder(mine, parsed, force=False)
     relabelled = sweep.parse_sweep(raw_sweep({"mode": ["global"]}, table={"columns": "mode"}),
                                    tmp_path / "s.yaml")
-    sweep.prepare_folder(other, relabelled, force=False)  # a new table: layout resumes
+    sweep.prepare_folder(mine, relabelled, force=False)  # a new table: layout resumes
     changed = sweep.parse_sweep(raw_sweep({"mode": ["global", "local-rigid"]}),
                                 tmp_path / "s.yaml")
-    with pytest.raises(OutputExistsError, match="different sweep"):
-        sweep.prepare_folder(other, changed, force=False)
+    with pytest.raises(OutputExistsError, match="different sweep.*use --force"):
+        sweep.prepare_folder(mine, changed, force=False)
+    sweep.prepare_folder(mine, changed, force=True)
     (tmp_path / "file").write_text("x")
     with pytest.raises(OutputExistsError, match="not a folder"):
         sweep.prepare_folder(tmp_path / "file", parsed, force=True)
