@@ -1,13 +1,18 @@
 """Command line: ``jacreg run``, ``jacreg validate``, ``jacreg sweep``.
 
 The commands only parse options and call library functions; every error a
-user can cause comes out as one line on stderr with exit status 2.
+user can cause comes out as one line on stderr with exit status 2. ``run`` and
+``sweep`` treat SIGTERM (``timeout``, a batch scheduler, ``docker stop``) like
+Ctrl-C: the library cleans up, and the command exits with status 143.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import click
@@ -22,21 +27,48 @@ def _fail(message: str, code: int) -> None:
     sys.exit(code)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that every cleanup for Ctrl-C runs for it too."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    # a second SIGTERM must not cut the cleanup of the first one short
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise Terminated
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt():
+    """Raise :class:`Terminated` on SIGTERM inside the ``with`` body (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():  # signals need it
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def reported(interrupted: str):
     """Turn jacreg's exceptions into one line on stderr and an exit status.
 
-    ``interrupted`` is what Ctrl-C leaves behind, said in the command's terms.
+    ``interrupted`` is what Ctrl-C (130) or SIGTERM (143) leaves behind, said in the
+    command's terms.
     """
 
     def decorate(func):
         @functools.wraps(func)
         def wrapper(*args, **kwargs):
             try:
-                return func(*args, **kwargs)
+                with sigterm_as_interrupt():
+                    return func(*args, **kwargs)
             except UsageError as exc:
                 _fail(str(exc), 2)
             except JacregError as exc:
                 _fail(str(exc), 1)
+            except Terminated:
+                _fail(f"terminated; {interrupted}", 143)
             except KeyboardInterrupt:
                 _fail(f"interrupted; {interrupted}", 130)
 
@@ -117,7 +149,11 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
     """Run the parameter grid of CONFIG's sweep: section; write runs, summary, montage."""
     from .sweep import run_sweep
 
-    run_sweep(config, output, jobs=jobs, scheduler=scheduler, force=force, progress=not quiet)
+    result = run_sweep(config, output, jobs=jobs, scheduler=scheduler, force=force,
+                       progress=not quiet)
+    if result.failed:  # said even with -q: a sweep is not done while a point has failed
+        _fail(f"{len(result.failed)} of {len(result.rows)} grid points failed; "
+              f"see {result.folder / 'summary.csv'}", 1)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -68,10 +68,12 @@ Execution
 where available, else ``spawn``, so a script calling :func:`run_sweep` needs the usual
 ``if __name__ == "__main__":`` guard); ``scheduler=ADDRESS`` sends the runs to a running Dask
 distributed cluster, whose workers need jacreg installed and the output folder and images at
-the same paths (a shared file system). On Ctrl-C the pending runs
-are cancelled, local workers are stopped, their half-written folders removed and the summary of
-what finished is written before ``KeyboardInterrupt`` is re-raised; a run already started on a
-Dask worker cannot be stopped from here and may still complete.
+the same paths (a shared file system). On Ctrl-C (or any ``KeyboardInterrupt``, which is what
+the CLI turns SIGTERM into) the pending runs are cancelled, local workers are killed (they
+ignore SIGINT and SIGTERM themselves, so that a signal to the whole process group does not fail
+their points), their half-written folders removed and the summary of what finished is written
+before the exception is re-raised; a run already started on a Dask worker cannot be stopped
+from here and may still complete.
 """
 
 from __future__ import annotations
@@ -478,8 +480,9 @@ def _serial(tasks: Sequence[_Task]) -> Iterator[tuple[_Task, dict[str, Any]]]:
 
 
 def _ignore_sigint() -> None:
-    """Worker initializer: Ctrl-C is the parent's to handle."""
+    """Worker initializer: Ctrl-C and SIGTERM are the parent's to handle (it kills workers)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _mp_context():
@@ -494,8 +497,9 @@ def _stop_pool(executor: ProcessPoolExecutor) -> None:
     # concurrent.futures has no public way to stop running tasks; terminate the workers.
     processes = list((getattr(executor, "_processes", None) or {}).values())
     executor.shutdown(wait=False, cancel_futures=True)
+    # SIGKILL: workers ignore SIGTERM; the parent removes their staging folders afterwards
     for process in processes:
-        process.terminate()
+        process.kill()
     for process in processes:
         process.join(5)
 

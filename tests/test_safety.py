@@ -1,10 +1,13 @@
-"""Output safety: --force, locking, stale staging folders, OS errors (issue 11)."""
+"""Output safety: --force, locking, SIGTERM, OS errors, the sweep's exit status (issue 11)."""
 
+import csv
 import errno
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -17,6 +20,9 @@ from jacreg.cli import main
 from .conftest import FAST, sample_paths
 
 JACREG = [sys.executable, "-m", "jacreg"]
+#: Settings that keep a run going until it is stopped from outside.
+ENDLESS = {"stop": {"max_iterations": 1_000_000, "patience": 1_000_000, "tol": 0.0},
+           "multiscale": {"enabled": False}}
 
 
 def _write(path: Path, data: dict) -> Path:
@@ -36,6 +42,14 @@ def _jacreg(*args, cwd: Path, **kwargs) -> subprocess.CompletedProcess:
 
 def _hidden(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+def _wait_for(predicate, seconds: float = 60.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out waiting")
+        time.sleep(0.05)
 
 
 def _dead_pid() -> int:
@@ -149,7 +163,54 @@ def test_a_locked_output_folder_is_refused_at_once(tmp_path):
 
 
 # ---------------------------------------------------------------------------
-# item 3: stale staging folders of dead processes
+# item 3: SIGTERM like Ctrl-C; stale staging folders of dead processes
+
+
+@pytest.mark.slow
+def test_sigterm_during_run_cleans_up(tmp_path):
+    config = _run_config(tmp_path / "c.yaml", **ENDLESS)
+    process = subprocess.Popen([*JACREG, "run", str(config), "-o", "out", "-q"], cwd=tmp_path,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for(lambda: list(tmp_path.glob(".out.partial-*")))
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=30)
+    finally:
+        process.kill()
+    assert process.returncode == 143
+    assert stderr == "jacreg: error: terminated; no output folder was completed\n"
+    assert not (tmp_path / "out").exists() and _hidden(tmp_path) == []
+
+
+@pytest.mark.slow
+def test_sigterm_during_parallel_sweep_leaves_no_process(tmp_path):
+    config = _write(tmp_path / "s.yaml", {**sample_paths("elastic", 64), **ENDLESS,
+                                          "sweep": {"optimize.step": [0.1, 0.2, 0.3]}})
+    process = subprocess.Popen([*JACREG, "sweep", str(config), "-o", "out", "-q", "-j", "2"],
+                               cwd=tmp_path, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True)
+    out = tmp_path / "out"
+
+    def group_gone() -> bool:  # workers, forkserver and resource tracker share the group
+        try:
+            os.killpg(process.pid, 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+    try:
+        _wait_for(lambda: len(list(out.glob(".*.partial-*"))) == 2)
+        process.send_signal(signal.SIGTERM)
+        _, stderr = process.communicate(timeout=60)
+        assert process.returncode == 143
+        assert stderr.startswith("jacreg: error: terminated;") and stderr.count("\n") == 1
+        _wait_for(group_gone, 10)
+    finally:
+        if not group_gone():  # a failed test must not leave the sweep's processes running
+            os.killpg(process.pid, signal.SIGKILL)
+    with (out / "summary.csv").open() as handle:
+        assert [row["status"] for row in csv.DictReader(handle)] == ["pending"] * 3
+    assert _hidden(out) == [".jacreg"] and _hidden(tmp_path) == []
 
 
 def test_stale_staging_of_dead_processes_is_removed(runner, tmp_path):
@@ -217,3 +278,17 @@ def test_failed_swap_keeps_the_old_folder(runner, tmp_path, monkeypatch):
     assert failed.exit_code == 2 and "Device or resource busy" in failed.output
     assert {p.name: p.read_bytes() for p in (tmp_path / "out").iterdir()} == old
     assert _hidden(tmp_path) == []
+
+
+# ---------------------------------------------------------------------------
+# item 9: a sweep with a failed grid point exits 1
+
+
+def test_sweep_with_a_failed_point_exits_1_even_quiet(runner, tmp_path):
+    config = str(_write(tmp_path / "s.yaml", {**sample_paths("phantom_rot05"), **FAST,
+                                              "sweep": {"optimize.step": [0.25, -1.0]}}))
+    done = runner.invoke(main, ["sweep", config, "-o", "out", "-q", "-j", "1"])
+    assert done.exit_code == 1
+    assert done.output == "jacreg: error: 1 of 2 grid points failed; see out/summary.csv\n"
+    with (tmp_path / "out" / "summary.csv").open() as handle:
+        assert [row["status"] for row in csv.DictReader(handle)] == ["finished", "failed"]
