@@ -51,7 +51,7 @@ SWEEP_FILES = frozenset({STAMP, "sweep.yaml", "summary.csv"})
 SWEEP_FILE_PATTERNS = (re.compile(r"montage.*\.png"),
                        re.compile(r"\.(sweep\.yaml|summary\.csv|jacreg)\.\d+\.tmp"))
 #: Hidden entries jacreg makes next to an output folder: staging folders and lock files.
-HIDDEN = re.compile(r"\.(?P<name>.+)\.(?:(?:partial|old)-[A-Za-z0-9.-]+-\d+-\w+|jacreg-lock)")
+HIDDEN = re.compile(r"\..+\.(?:(?:partial|old)-[A-Za-z0-9.-]+-\d+-\w+|jacreg-lock)")
 #: OS errors that say the chosen folder cannot be used (the user's to change: exit 2).
 FOLDER_ERRNOS = frozenset({errno.EROFS, errno.EACCES, errno.EPERM, errno.EBUSY,
                            errno.ENOTDIR, errno.EISDIR, errno.ENAMETOOLONG, errno.ELOOP})
@@ -121,10 +121,6 @@ def refuse_protected(folder: Path, inputs: Iterable[str | Path] = ()) -> None:
                                     "choose a folder that holds none of the inputs")
 
 
-def _is_run_name(name: str) -> bool:
-    return name in RUN_NAMES
-
-
 def _is_sweep_entry(entry: Path) -> bool:
     name = entry.name
     if name in SWEEP_FILES or any(p.fullmatch(name) for p in SWEEP_FILE_PATTERNS):
@@ -142,7 +138,7 @@ def foreign_entry(folder: Path, kind: str) -> str | None:
     """The first entry (sorted) of ``folder`` that jacreg does not write into a ``kind`` folder."""
     for entry in sorted(folder.iterdir()):
         if kind == "run":
-            mine = _is_run_name(entry.name) and entry.is_file() and not entry.is_symlink()
+            mine = entry.name in RUN_NAMES and entry.is_file() and not entry.is_symlink()
         else:
             mine = _is_sweep_entry(entry)
         if not mine:
@@ -358,8 +354,8 @@ def staged_folder(folder: Path, force: bool = False, *,
     """
     folder = Path(folder)
     inputs = list(inputs)
-    refuse_protected(folder, inputs)
     with reported_os_errors(folder):
+        refuse_protected(folder, inputs)
         folder.parent.mkdir(parents=True, exist_ok=True)
         with folder_lock(folder):
             remove_stale_staging(folder)

@@ -867,7 +867,8 @@ def run_sweep(
     points = grid_points(sweep)
     folder = Path(output) if output is not None else default_folder(sweep)
     inputs = _inputs(sweep, points)
-    refuse_protected(folder, inputs)
+    with reported_os_errors(folder):
+        refuse_protected(folder, inputs)
     client = connect(scheduler) if scheduler else None
     try:
         with reported_os_errors(folder):
