@@ -84,6 +84,20 @@ def stamp_kind(folder: Path) -> str | None:
     return stamp.get("kind") if isinstance(stamp, dict) else None
 
 
+def legacy_run(folder: Path) -> bool:
+    """Whether ``folder`` is a run folder of a jacreg from before the stamp (0.1.0 and older).
+
+    Such a folder is recognised by its ``metrics.json`` naming a ``jacreg_version`` and by
+    holding nothing but names a run writes; anything else in it keeps it foreign.
+    """
+    try:
+        metrics = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return (isinstance(metrics, dict) and "jacreg_version" in metrics
+            and foreign_entry(folder, "run") is None)
+
+
 # ---------------------------------------------------------------------------
 # which folders may be used
 
@@ -149,6 +163,8 @@ def foreign_entry(folder: Path, kind: str) -> str | None:
 def replace_refusal(folder: Path, kind: str) -> str | None:
     """Why ``force`` may not replace (run) or rerun into (sweep) ``folder``; ``None`` if it may."""
     found = stamp_kind(folder)
+    if found is None and kind == "run" and legacy_run(folder):
+        found = "run"
     if found is None:
         return (f"it was not written by jacreg (no {STAMP} stamp; remove a folder from a jacreg "
                 "without stamps yourself)")

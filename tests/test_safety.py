@@ -106,6 +106,18 @@ def test_force_rules_for_run_folders(runner, tmp_path, monkeypatch):
     (unstamped / "metrics.json").write_text("{}")
     refused = runner.invoke(main, ["run", config, "-o", "unstamped", "-q", "--force"])
     assert refused.exit_code == 2 and "no .jacreg stamp" in refused.output
+    # a run folder of a jacreg from before the stamp: its metrics.json names the version and it
+    # holds only run outputs, so --force may replace it; one foreign file keeps it safe
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    (legacy / "metrics.json").write_text('{"jacreg_version": "0.1.0"}')
+    (legacy / "warped.png").write_bytes(b"")
+    (legacy / "notes.txt").write_text("mine")
+    refused = runner.invoke(main, ["run", config, "-o", "legacy", "-q", "--force"])
+    assert refused.exit_code == 2 and (legacy / "notes.txt").exists()
+    (legacy / "notes.txt").unlink()
+    assert runner.invoke(main, ["run", config, "-o", "legacy", "-q", "--force"]).exit_code == 0
+    assert outputs.stamp_kind(legacy) == "run"
     home = tmp_path / "home"
     home.mkdir()
     monkeypatch.setenv("HOME", str(home))
