@@ -7,7 +7,7 @@ For node ``k`` at position ``p`` the thesis's cost is ``|d_k(p)|`` with
 where ``∇R(p)`` is bilinearly interpolated and ``gM_k = ∇M(x_k)`` is read once
 per cycle at the node's original pixel. The same machinery evaluates the two
 alternatives of METHOD section 9: the determinant of edge-normalised gradients
-and the normalised-gradient-field cost ``1 - cos_eps^2``.
+and a normalised-gradient-field cost (``1 - cos^2``, see :func:`ngf_factors`).
 
 Gradients are central differences (``numpy.gradient``) in per-pixel units; the
 derivatives of the reference's gradient field are central differences of it.
@@ -218,6 +218,62 @@ def evaluate(
     return Evaluation(det=det, cost=cost, direction=direction, free=free)
 
 
+#: Relative rounding error of the float32 determinant G_y m_x - G_x m_y (a few ulps of |G||m|).
+DET_NOISE = np.float32(4.0 * np.finfo(np.float32).eps)
+
+
+def _rounded_to_zero(det: np.ndarray, product: np.ndarray) -> np.ndarray:
+    """``det`` with the values below their own rounding error set to exactly 0, in place.
+
+    For parallel gradients (identical images at the identity) the float32
+    determinant is rounding noise of the size of ``eps |G||m|``, of random sign.
+    Its sign would turn the unit descent direction on full, and the damping
+    ``|d| / d_ref`` is too weak to stop that noise from growing across the
+    nullset's kink, so a node on its optimum would start to drift.
+    """
+    noise = np.abs(product)
+    noise *= DET_NOISE
+    np.copyto(det, np.float32(0.0), where=np.abs(det) <= noise)
+    return det
+
+
+#: delta of the NGF cost, on the squared length scale of edge-normalised gradients (< 1):
+#: nodes where both gradients are much weaker than sqrt(delta) neither pull nor cost much.
+#: 0.2 measured best of 0.001-1 on the 32/64 px samples (mean EPE ratio).
+NGF_DELTA = np.float32(0.2)
+
+
+def ngf_factors(gradient: np.ndarray, m_x: np.ndarray, m_y: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NGF cost ``c`` and the factors ``a, b`` of its gradient ``a grad G_x + b grad G_y``.
+
+    With ``u = G - m`` and ``w = G + m`` (edge-normalised gradients ``G`` of the
+    reference at ``p`` (complex) and ``m`` of the node)
+
+        c = |u|^2 |w|^2 / (|G|^2 + |m|^2 + delta)^2
+
+    which is ``1 - cos^2`` of the angle for strong gradients of equal length,
+    0 for ``G = ±m`` (so sign-invariant), and high (``|m|^4 / (|m|^2 + delta)^2``)
+    for an edge of either image on a plateau of the other. Unlike ``1 - (G . m)^2``
+    its minimum over ``p`` is at ``G = ±m`` exactly: the gradient carries a factor
+    ``|u|`` or ``|w|``, so a node whose reference gradient equals its own (identical
+    images) does not move, where ``1 - (G . m)^2`` pulls it toward stronger edges.
+    """
+    u_x, u_y = gradient.real - m_x, gradient.imag - m_y
+    w_x, w_y = gradient.real + m_x, gradient.imag + m_y
+    uu = u_x * u_x + u_y * u_y
+    ww = w_x * w_x + w_y * w_y
+    inverse = np.float32(2.0) / (uu + ww + np.float32(2.0) * NGF_DELTA)  # 1 / n
+    cost = uu * ww * inverse * inverse
+    # grad c = (|w|^2 grad |u|^2 + |u|^2 grad |w|^2) / n^2 - 2 c grad n / n,
+    # grad |u|^2 = 2 (u_x grad G_x + u_y grad G_y), grad n = 2 (G_x grad G_x + G_y grad G_y)
+    square = np.float32(2.0) * inverse * inverse
+    pull = np.float32(4.0) * cost * inverse
+    factor_a = square * (ww * u_x + uu * w_x) - pull * gradient.real
+    factor_b = square * (ww * u_y + uu * w_y) - pull * gradient.imag
+    return cost, factor_a, factor_b
+
+
 def evaluate_rows(
     fields: ReferenceFields,
     nodes: NodeFeatures,
@@ -244,7 +300,7 @@ def evaluate_rows(
     determinant = config.objective in DETERMINANT_OBJECTIVES
     det = cost = None
     if determinant or not direction_only:
-        det = np.negative(product.imag)
+        det = _rounded_to_zero(np.negative(product.imag), product)
     # the cost gradient is a grad G_x + b grad G_y (+ the intensity term): per-node real
     # factors a, b, so that each complex vector is touched once
     if determinant:  # grad |d| = sign(d) (m_y grad G_x - m_x grad G_y)
@@ -253,12 +309,10 @@ def evaluate_rows(
             cost = np.abs(det)
         factor_a, factor_b = sign * m_y, sign * m_x
         np.negative(factor_b, out=factor_b)
-    else:  # ngf: cost 1 - (G . m)^2, gradient -2 (G . m) (m_x grad G_x + m_y grad G_y)
-        dot = product.real
+    else:  # ngf: see ngf_factors
+        ngf_cost, factor_a, factor_b = ngf_factors(gradient, m_x, m_y)
         if not direction_only:
-            cost = np.subtract(np.float32(1.0), dot * dot)
-        dot = dot * np.float32(-2.0)
-        factor_a, factor_b = dot * m_x, dot * m_y
+            cost = ngf_cost
     grad = jac[..., 0] * factor_a
     grad += jac[..., 1] * factor_b
     free = None

@@ -10,7 +10,13 @@ import pytest
 from scipy import ndimage
 
 from jacreg.config import OptimizeConfig
-from jacreg.jacobian import evaluate, image_gradient, node_features, reference_fields
+from jacreg.jacobian import (
+    NGF_DELTA,
+    evaluate,
+    image_gradient,
+    node_features,
+    reference_fields,
+)
 from jacreg.nullset import count_regions, label_regions
 from jacreg.optimize import (
     fold_guard,
@@ -74,10 +80,15 @@ def _expected(ref, mat, positions, config):
         grad_x = np.sign(det) * (s["gxx"] * m_y - s["gyx"] * m_x)
         grad_y = np.sign(det) * (s["gxy"] * m_y - s["gyy"] * m_x)
     else:
-        dot = s["gx"] * m_x + s["gy"] * m_y
-        cost = 1 - dot ** 2
-        grad_x = -2 * dot * (s["gxx"] * m_x + s["gyx"] * m_y)
-        grad_y = -2 * dot * (s["gxy"] * m_x + s["gyy"] * m_y)
+        # |G - m|^2 |G + m|^2 / (|G|^2 + |m|^2 + delta)^2, differentiated term by term
+        u_x, u_y, w_x, w_y = s["gx"] - m_x, s["gy"] - m_y, s["gx"] + m_x, s["gy"] + m_y
+        uu, ww = u_x ** 2 + u_y ** 2, w_x ** 2 + w_y ** 2
+        n = s["gx"] ** 2 + s["gy"] ** 2 + m_x ** 2 + m_y ** 2 + float(NGF_DELTA)
+        cost = uu * ww / n ** 2
+        a = 2 * (ww * u_x + uu * w_x) / n ** 2 - 4 * cost * s["gx"] / n
+        b = 2 * (ww * u_y + uu * w_y) / n ** 2 - 4 * cost * s["gy"] / n
+        grad_x = a * s["gxx"] + b * s["gyx"]
+        grad_y = a * s["gxy"] + b * s["gyy"]
     w = config.intensity_weight
     residual = s["r"] - mat
     cost = cost + w * residual ** 2

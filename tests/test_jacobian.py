@@ -4,6 +4,7 @@ import numpy as np
 
 from jacreg.config import OptimizeConfig
 from jacreg.jacobian import (
+    NGF_DELTA,
     determinant_map,
     evaluate,
     image_gradient,
@@ -67,4 +68,5 @@ def test_ngf_cost_is_zero_for_parallel_edges_and_high_on_plateau():
     np.testing.assert_allclose(ev.cost, 0.0, atol=1e-4)
     flat = np.full_like(ref, 0.5)
     ev = evaluate(reference_fields(flat, config), nodes, identity_positions(ref.shape), config)
-    np.testing.assert_allclose(ev.cost, 1.0, atol=1e-6)
+    # |m|^4 / (|m|^2 + delta)^2 with |m| = 1: high, where parallel edges cost 0
+    np.testing.assert_allclose(ev.cost, 1.0 / (1.0 + float(NGF_DELTA)) ** 2, atol=1e-5)
