@@ -6,15 +6,18 @@ user can cause comes out as one line on stderr with exit status 2.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import sys
+import warnings
 from pathlib import Path
 
 import click
 
 from . import __version__
-from .config import dump_yaml, load_config
-from .errors import JacregError, UsageError
+from .config import dump_yaml, load_config, load_yaml, resolve
+from .errors import JacregError, JacregNotice, JacregWarning, UsageError
+from .io import check_input_files
 
 
 def _fail(message: str, code: int) -> None:
@@ -60,10 +63,36 @@ force_option = click.option("--force", is_flag=True, help="Replace an existing o
 quiet_option = click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 
 
+@contextlib.contextmanager
+def _warnings_as_lines():
+    """Show the library's notices and warnings as one ``jacreg: note:`` / ``warning:`` line.
+
+    The library prints nothing; it emits :class:`JacregNotice` and
+    :class:`JacregWarning` through :mod:`warnings`, every time (not once per place).
+    """
+    with warnings.catch_warnings():
+        fallback = warnings.showwarning
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            if issubclass(category, JacregNotice):
+                click.echo(f"jacreg: note: {message}", err=True)
+            elif issubclass(category, JacregWarning):
+                click.echo(f"jacreg: warning: {message}", err=True)
+            else:
+                fallback(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show
+        warnings.simplefilter("always", JacregNotice)
+        warnings.simplefilter("always", JacregWarning)
+        yield
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="jacreg")
-def main() -> None:
+@click.pass_context
+def main(ctx: click.Context) -> None:
     """Elastic registration of 2D gray images along the Jacobian nullset."""
+    ctx.with_resource(_warnings_as_lines())
 
 
 @main.command()
@@ -95,8 +124,29 @@ def run(config: Path, output: Path | None, overrides: tuple[str, ...], force: bo
 @set_option
 @reported("nothing was written")
 def validate(config: Path, overrides: tuple[str, ...]) -> None:
-    """Print the resolved config of CONFIG (defaults filled in), or the error."""
-    click.echo(dump_yaml(load_config(config, list(overrides))), nl=False)
+    """Print the resolved config of CONFIG (defaults filled in), or the error.
+
+    Checks that the images (and ground truth) it names exist. For a sweep
+    config, every grid point is resolved and checked, and the run part printed.
+    """
+    if "sweep" not in load_yaml(config):
+        resolved = load_config(config, list(overrides))
+        check_input_files(resolved.reference, resolved.matching, resolved.ground_truth)
+        click.echo(dump_yaml(resolved), nl=False)
+        return
+    from .sweep import grid_points, load_sweep, resolve_point
+
+    sweep = load_sweep(config)
+    points = grid_points(sweep)
+    for point in points:
+        try:
+            point_config = resolve_point(sweep, point, Path("."))
+            check_input_files(*(point_config[key] for key in
+                                ("reference", "matching", "ground_truth")))
+        except UsageError as exc:
+            raise type(exc)(f"grid point {point.run_id}: {exc}") from None
+    click.echo(dump_yaml(resolve(sweep.run, list(overrides), base_dir=sweep.base_dir)), nl=False)
+    click.echo(f"# sweep: {len(points)} grid point(s) over {', '.join(sweep.keys)}, each valid")
 
 
 @main.command()

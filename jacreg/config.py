@@ -26,12 +26,13 @@ THESIS_DAMPING = 1.0 / 255.0**2
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # inf and NaN are refused for every float key: they would turn node positions into NaN
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class PeronaMalikConfig(_Section):
     iterations: int = Field(0, ge=0, le=100_000, description="Perona–Malik iterations (0 = off).")
-    conductance: float = Field(0.2, gt=0, description="Conductance K (edge threshold).")
+    conductance: float = Field(0.2, gt=0, le=1e3, description="Conductance K (edge threshold).")
     dt: float = Field(0.2, gt=0, le=0.25, description="Explicit time step (stable up to 0.25).")
     function: Literal["exponential", "rational"] = Field(
         "exponential", description="Edge-stopping g(s): exp(-(s/K)^2) or 1/(1+(s/K)^2)."
@@ -59,7 +60,7 @@ class MultiscaleConfig(_Section):
         4, ge=1, description="Blur decrement per cycle (None: max(1, B // 8))."
     )
     schedule: Literal["linear", "halving"] | Annotated[
-        list[Annotated[int, Field(ge=0)]], Field(min_length=1)
+        list[Annotated[int, Field(ge=0, le=10_000)]], Field(min_length=1)
     ] = Field(
         "linear", description="'linear' (B, B-s, ..., 0), 'halving', or an explicit list."
     )
@@ -71,13 +72,15 @@ class MultiscaleConfig(_Section):
     downsample_sigma: float = Field(
         2.0,
         gt=0,
+        le=1e3,
         description="Downsample a cycle by f only while its blur sqrt(B/2) spans at least "
         "this many coarse pixels.",
     )
 
 
 class RegularizationConfig(_Section):
-    weight: float = Field(2.0, ge=0, description="lambda: weight of the neighbour term (0 = off).")
+    weight: float = Field(2.0, ge=0, le=1e6,
+                          description="lambda: weight of the neighbour term (0 = off).")
     kind: Literal["neighbour-average", "gaussian", "spring"] = Field(
         "neighbour-average",
         description="Neighbour term: the thesis's weighted 8-neighbour average, none "
@@ -85,8 +88,10 @@ class RegularizationConfig(_Section):
     )
     distance: bool = Field(True, description="Use the distance weight 1/|p_n - p_k|.")
     information: bool = Field(True, description="Use the information weight |gM_n|/|d_n|.")
-    fluid_sigma: float = Field(0.0, ge=0, description="Gaussian sigma (px) on the step field.")
-    elastic_sigma: float = Field(2.5, ge=0, description="Gaussian sigma (px) on the displacement.")
+    fluid_sigma: float = Field(0.0, ge=0, le=500,
+                               description="Gaussian sigma (px) on the step field.")
+    elastic_sigma: float = Field(2.5, ge=0, le=500,
+                                 description="Gaussian sigma (px) on the displacement.")
     scale_with_blur: bool = Field(
         True,
         description="Widen both sigmas by the blur of each cycle: sqrt(sigma^2 + B/2).",
@@ -102,23 +107,27 @@ class OptimizeConfig(_Section):
         False, description="Per-node h: halve when a node's step reverses, regrow up to step."
     )
     damping: float = Field(
-        THESIS_DAMPING, ge=0, description="d_ref of w_d = min(|d|/d_ref, 1); 0 disables damping."
+        THESIS_DAMPING, ge=0, le=1e6,
+        description="d_ref of w_d = min(|d|/d_ref, 1); 0 disables damping."
     )
     objective: Literal["determinant", "normalized-determinant", "ngf"] = Field(
         "ngf",
         description="Cost per node: det, det of edge-normalised gradients, or NGF 1 - cos^2.",
     )
     edge_eps: float = Field(
-        0.1, gt=0, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
+        0.1, ge=1e-6, le=1e3, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
     )
     intensity_weight: float = Field(
-        1000.0, ge=0, description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
+        1000.0, ge=0, le=1e6,
+        description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
     )
     plateau_threshold: float = Field(
-        0.0, ge=0, description="Gradient norm below which a position neither attracts nor holds."
+        0.0, ge=0, le=1e3,
+        description="Gradient norm below which a position neither attracts nor holds."
     )
     near_zero: float = Field(
-        1e-9, ge=0, description="|d| below this is the near-zero class (no sign, no crossing)."
+        1e-9, ge=0, le=1e3,
+        description="|d| below this is the near-zero class (no sign, no crossing)."
     )
     fold_guard: bool = Field(True, description="Shorten steps that would flip a mesh triangle.")
     regularization: RegularizationConfig = Field(default_factory=RegularizationConfig)
@@ -127,7 +136,8 @@ class OptimizeConfig(_Section):
 class StopConfig(_Section):
     patience: int = Field(10, ge=0, description="SAD rises tolerated per cycle before stopping.")
     max_iterations: int = Field(500, ge=1, le=1_000_000, description="Iterations per cycle.")
-    tol: float = Field(1e-3, ge=0, description="Stop a cycle when mean |v| (px) falls below.")
+    tol: float = Field(1e-3, ge=0, le=1e3,
+                       description="Stop a cycle when mean |v| (px) falls below.")
 
 
 class OutputConfig(_Section):
@@ -256,9 +266,10 @@ def parse_override(item: str) -> tuple[str, Any]:
     key, _, text = item.partition("=")
     key = key.strip()
     try:
-        value = yaml.safe_load(text) if text.strip() else None
+        value = yaml.load(text, Loader=UniqueKeyLoader) if text.strip() else None  # noqa: S506
     except yaml.YAMLError as exc:
-        raise ConfigError(f"--set {key}: cannot parse value '{text}': {exc}") from None
+        raise ConfigError(f"--set {key}: cannot parse value '{text}': {_yaml_problem(exc)}"
+                          ) from None
     return key, value
 
 
@@ -306,7 +317,11 @@ def _format_validation_error(exc: ValidationError) -> str:
     For a union (``schedule``: a name or a list), pydantic reports every branch;
     the deepest location names the actual problem, and branch tags are dropped.
     """
-    err = max(exc.errors(), key=lambda e: len(e["loc"]))
+    # the deepest error; for a list given to a name-or-list key, the list branch's error
+    err = max(exc.errors(), key=lambda e: (len(e["loc"]), not (
+        e["type"] == "literal_error" and isinstance(e.get("input"), list))))
+    if err["type"] == "too_short":
+        err = {**err, "msg": "needs at least one entry"}
     parts = []
     for part in err["loc"]:
         if isinstance(part, int):
@@ -371,17 +386,51 @@ def resolve(
     return config
 
 
+class _DuplicateKeyError(yaml.YAMLError):
+    """A mapping names the same key twice (PyYAML would keep the last silently)."""
+
+
+class UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key repeated within one mapping."""
+
+    def construct_mapping(self, node, deep=False):
+        first: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":  # '<<' merges may override
+                continue
+            key = self.construct_object(key_node, deep=True)
+            line = key_node.start_mark.line + 1
+            try:
+                if key in first:
+                    raise _DuplicateKeyError(f"duplicate key {key!r} at line {line} "
+                                             f"(first at line {first[key]})")
+                first[key] = line
+            except TypeError:  # an unhashable key: construct_mapping reports it
+                pass
+        return super().construct_mapping(node, deep=deep)
+
+
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """One line for a YAML error: what is wrong and where (PyYAML's text spans lines)."""
+    if isinstance(exc, _DuplicateKeyError):
+        return str(exc)
+    mark = getattr(exc, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+    problem = getattr(exc, "problem", None)
+    return f"malformed YAML{where}" + (f" ({problem})" if problem else "")
+
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
-    """Read a YAML mapping, with one-line errors for missing or malformed files."""
+    """Read a YAML mapping, with one-line errors for missing, malformed or ambiguous files."""
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"config file {path} is a directory, not a YAML file")
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=UniqueKeyLoader)  # noqa: S506
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ConfigError(f"{path}: malformed YAML{where}") from None
+        raise ConfigError(f"{path}: {_yaml_problem(exc)}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read config: {exc}") from None
     if data is None:
@@ -394,7 +443,11 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
 def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConfig:
     """Read, layer and validate the config at ``path``; image paths become absolute."""
     path = Path(path)
-    return resolve(load_yaml(path), overrides, base_dir=path.parent.resolve())
+    raw = load_yaml(path)
+    if "sweep" in raw:
+        raise ConfigError(f"{path} is a sweep config (it has a 'sweep:' section); run it with "
+                          f"'jacreg sweep {path}'")
+    return resolve(raw, overrides, base_dir=path.parent.resolve())
 
 
 def to_dict(config: RunConfig) -> dict[str, Any]:

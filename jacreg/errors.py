@@ -33,3 +33,15 @@ class MissingExtraError(UsageError):
 
 class RunError(JacregError):
     """A run failed for a reason other than bad input (exit 1)."""
+
+
+class JacregWarning(UserWarning):
+    """A run finished, but its result is probably not what the user wants.
+
+    The library emits it with :func:`warnings.warn`; the CLI shows it as one
+    ``jacreg: warning: ...`` line on stderr.
+    """
+
+
+class JacregNotice(UserWarning):
+    """How an input was read (frame, channels, intensity scale): the CLI's ``jacreg: note:``."""

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from .config import OptimizeConfig, StopConfig
+from .errors import RunError
 from .jacobian import (
     Evaluation,
     NodeFeatures,
@@ -55,9 +56,10 @@ def identity_positions(shape: tuple[int, int]) -> np.ndarray:
 
 def damping_weight(cost: np.ndarray, d_ref: float) -> np.ndarray:
     """Determinant damping ``w_d = min(|d| / d_ref, 1)`` (1 everywhere when ``d_ref = 0``)."""
+    d_ref = np.float32(d_ref)  # a positive d_ref below float32's range is 0 here
     if d_ref <= 0:
         return np.ones_like(cost)
-    return np.minimum(cost / np.float32(d_ref), np.float32(1.0))
+    return np.minimum(cost / d_ref, np.float32(1.0))
 
 
 def gradient_step(
@@ -615,6 +617,14 @@ def _record(iteration: int, ev: Evaluation, mean_step: float, classes: np.ndarra
     )
 
 
+def _non_finite_message(iteration: int, velocity: np.ndarray) -> str:
+    """The one-line reason for stopping a run whose node positions became NaN or infinite."""
+    bad = int(np.count_nonzero(~np.isfinite(velocity).all(axis=-1)))
+    return (f"the node positions became non-finite (NaN or infinite) at iteration "
+            f"{iteration} of a cycle, at {bad} node(s); lower optimize.intensity_weight, "
+            "optimize.regularization.weight or optimize.step")
+
+
 def run_cycle(
     fields: ReferenceFields,
     nodes: NodeFeatures,
@@ -682,6 +692,8 @@ def run_cycle(
         positions = positions + velocity
         current = evaluate(fields, nodes, positions, config)
         mean_step = float(np.mean(np.abs(as_complex(velocity)), dtype=np.float64))
+        if not np.isfinite(mean_step):  # one NaN or inf node makes the mean non-finite
+            raise RunError(_non_finite_message(iteration, velocity))
         classes = (sign_classes(current.det, config.near_zero)
                    if mode != "local-rigid" else decomposition.classes)
         record = _record(iteration, current, mean_step, classes, count_regions)

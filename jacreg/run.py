@@ -13,7 +13,7 @@ import numpy as np
 from . import __version__
 from .config import RunConfig, dump_yaml, load_config
 from .errors import ConfigError
-from .io import check_pair, read_field, read_image, staged_folder, write_json, write_png
+from .io import read_field, read_pair, staged_folder, write_json, write_png
 from .nullset import crossing_points, label_regions, sign_classes
 from .plots import (
     checkerboard,
@@ -44,9 +44,7 @@ def load_inputs(config: RunConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray |
     if not config.reference or not config.matching:
         missing = "reference" if not config.reference else "matching"
         raise ConfigError(f"config key '{missing}' is required (an image path)")
-    reference = read_image(config.reference, "reference")
-    matching = read_image(config.matching, "matching")
-    check_pair(reference, matching)
+    reference, matching = read_pair(config.reference, config.matching)
     truth = read_field(config.ground_truth, reference.shape) if config.ground_truth else None
     return reference, matching, truth
 

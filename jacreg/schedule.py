@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import tempfile
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,7 +19,8 @@ import numpy as np
 
 from . import __version__
 from .config import OptimizeConfig, RunConfig, blur_schedule, resolve
-from .io import check_pair
+from .errors import ConfigError, JacregWarning
+from .io import check_field, check_pair
 from .jacobian import NodeFeatures, ReferenceFields, evaluate, node_features, reference_fields
 from .levels import (
     downsample,
@@ -309,7 +311,7 @@ def register(
     Parameters
     ----------
     reference, matching : ndarray, shape (H, W)
-        Gray images: uint8, uint16 or float (float taken as already on [0, 1]).
+        Gray images, scaled to [0, 1] by type or data range (:func:`jacreg.io.unit_scale`).
     config : RunConfig or dict, optional
         A resolved config, or a mapping of (nested or dotted) overrides of the
         defaults, e.g. ``{"mode": "local-rigid", "preset": "thesis"}``.
@@ -336,6 +338,8 @@ def register(
         config = as_config(config)
     started = time.perf_counter()
     reference, matching = check_pair(reference, matching)
+    if ground_truth is not None:
+        ground_truth = check_field(ground_truth, reference.shape)
     if config.method != "jacobian":
         from .baselines import register_baseline
 
@@ -394,6 +398,10 @@ def register(
     return result
 
 
+#: ``diverged``: the NCC after the run is below the NCC before by more than this.
+DIVERGED_NCC = 0.01
+
+
 def compute_metrics(
     result: RegistrationResult,
     *,
@@ -431,6 +439,13 @@ def compute_metrics(
         "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
         "jacreg_version": __version__,
     }
+    metrics["diverged"] = bool(metrics["ncc_after"] < metrics["ncc_before"] - DIVERGED_NCC)
+    if metrics["diverged"]:
+        warnings.warn(
+            "the registration made the images less similar than not moving (NCC "
+            f"{metrics['ncc_before']:.2f} -> {metrics['ncc_after']:.2f}); the result is "
+            "probably not usable: compare the settings with the defaults (jacreg validate)",
+            JacregWarning, stacklevel=3)
     if ground_truth is not None:
         truth = np.asarray(ground_truth, dtype=np.float64)
         epe = endpoint_error(result.rendering.field, truth)
@@ -445,6 +460,12 @@ def compute_metrics(
 
 def as_config(overrides: dict[str, Any] | None) -> RunConfig:
     """A :class:`RunConfig` from nested and/or dotted overrides of the defaults."""
+    if isinstance(overrides, (str, os.PathLike)):
+        raise ConfigError(f"register() takes a RunConfig or a mapping of config keys, not the "
+                          f"path {str(overrides)!r}; read a file with jacreg.load_config(path)")
+    if overrides is not None and not isinstance(overrides, dict):
+        raise ConfigError(f"register() takes a RunConfig or a mapping of config keys, "
+                          f"not {type(overrides).__name__}")
     overrides = dict(overrides or {})
     dotted = {k: v for k, v in overrides.items() if "." in k}
     nested = {k: v for k, v in overrides.items() if "." not in k}

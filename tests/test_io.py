@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from jacreg.errors import ImageError
+from jacreg.errors import ImageError, JacregNotice
 from jacreg.io import check_pair, read_image, staged_folder
 
 
@@ -20,13 +20,13 @@ def test_8_and_16_bit_and_float_scale_to_unit(tmp_path):
     assert read_image(tmp_path / "c.tiff")[0, 4] == 0.5
 
 
-def test_colour_is_converted_with_a_notice(tmp_path, capsys):
+def test_colour_is_converted_with_a_notice(tmp_path):
     rgb = np.zeros((8, 8, 3), np.uint8)
     rgb[:, 4:, 2] = 200
     cv2.imwrite(str(tmp_path / "rgb.png"), rgb)
-    gray = read_image(tmp_path / "rgb.png")
+    with pytest.warns(JacregNotice, match="converted to gray"):  # the library prints nothing
+        gray = read_image(tmp_path / "rgb.png")
     assert gray.shape == (8, 8)
-    assert "converted to gray" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
