@@ -444,7 +444,9 @@ def compute_metrics(
         warnings.warn(
             "the registration made the images less similar than not moving (NCC "
             f"{metrics['ncc_before']:.2f} -> {metrics['ncc_after']:.2f}); the result is "
-            "probably not usable: compare the settings with the defaults (jacreg validate)",
+            "probably not usable: compare the settings with the defaults (jacreg validate)"
+            + ("; the thesis preset can do this by design"
+               if result.config.preset == "thesis" else ""),
             JacregWarning, stacklevel=3)
     if ground_truth is not None:
         truth = np.asarray(ground_truth, dtype=np.float64)
