@@ -15,8 +15,8 @@ import numpy as np
 
 from . import __version__
 from .config import RunConfig, dump_yaml, load_config
-from .errors import ConfigError
-from .io import check_pair, read_field, read_image, write_json, write_png
+from .errors import ConfigError, JacregWarning
+from .io import read_field, read_pair, write_json, write_png
 from .nullset import crossing_points, label_regions, sign_classes
 from .outputs import staged_folder
 from .plots import (
@@ -36,6 +36,7 @@ from .plots import (
     write_snapshots,
 )
 from .schedule import RegistrationResult, register
+from .sizing import warn_if_slow
 
 HISTORY_COLUMNS = (
     "cycle", "blur", "iteration", "total_iteration", "sad", "md", "mad", "cost",
@@ -55,9 +56,7 @@ def load_inputs(config: RunConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray |
     if not config.reference or not config.matching:
         missing = "reference" if not config.reference else "matching"
         raise ConfigError(f"config key '{missing}' is required (an image path)")
-    reference = read_image(config.reference, "reference")
-    matching = read_image(config.matching, "matching")
-    check_pair(reference, matching)
+    reference, matching = read_pair(config.reference, config.matching)
     truth = read_field(config.ground_truth, reference.shape) if config.ground_truth else None
     return reference, matching, truth
 
@@ -208,7 +207,7 @@ def _skip(log: logging.Logger | None, names: Sequence[str], exc: BaseException) 
     message = f"picture {', '.join(names)} skipped: {type(exc).__name__}: {exc}"
     if log is not None:
         log.warning("%s", message)
-    warnings.warn(message, RuntimeWarning, stacklevel=3)
+    warnings.warn(message, JacregWarning, stacklevel=3)
 
 
 def write_result(folder: Path, result: RegistrationResult, log: logging.Logger) -> None:
@@ -285,6 +284,7 @@ def run_experiment(
         inputs.append(config_path)
     folder = Path(output) if output is not None else default_output(config_path, config)
     reference, matching, truth = load_inputs(config)
+    warn_if_slow(reference.shape, config)
     inputs += [p for p in (config.reference, config.matching, config.ground_truth) if p]
     with staged_folder(folder, force=force, inputs=inputs) as staging:
         log, handler = _logger(staging / "run.log")

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import RunConfig, blur_schedule
+from .errors import JacregNotice
 from .levels import level_factor, level_shape
 
 #: Seconds per node-iteration of a whole run, by mode (see the module docstring).
@@ -105,7 +106,7 @@ def _duration(seconds: float) -> str:
 
 def warn_if_slow(shape: tuple[int, int], config: RunConfig,
                  threshold_s: float = SLOW_SECONDS) -> RunEstimate | None:
-    """Emit one ``UserWarning`` with the estimate when a run will take long.
+    """Emit one :class:`~jacreg.errors.JacregNotice` with the estimate when a run will take long.
 
     Only runs of the Jacobian method are estimated (the baselines take
     seconds). Returns the estimate when it warned, else ``None``.
@@ -120,6 +121,6 @@ def warn_if_slow(shape: tuple[int, int], config: RunConfig,
         f"{_duration(estimate.seconds)} (up to {_duration(estimate.seconds_at_most)} if every "
         f"cycle runs to stop.max_iterations) and about {estimate.peak_bytes / 1e9:.1f} GB of "
         "memory",
-        UserWarning, stacklevel=2,
+        JacregNotice, stacklevel=2,
     )
     return estimate

@@ -13,6 +13,7 @@ import pytest
 from PIL import Image
 
 from jacreg import plots, run
+from jacreg.errors import JacregNotice, JacregWarning
 from jacreg.montage import MAX_WIDTH, Axis, Cell, plot_montage, table_bands
 from jacreg.nullset import decompose, sign_classes
 from jacreg.optimize import identity_positions
@@ -188,7 +189,7 @@ def test_a_failing_picture_is_skipped_and_the_numbers_are_written(write_config, 
         raise MemoryError("picture too big")
 
     monkeypatch.setattr(run, "plot_field", no_memory)
-    with pytest.warns(RuntimeWarning, match="field.png skipped: MemoryError"):
+    with pytest.warns(JacregWarning, match="field.png skipped: MemoryError"):
         folder, _ = run_experiment(_fast_config(write_config), tmp_path / "out", progress=False)
     names = {p.name for p in folder.iterdir()}
     assert "field.png" not in names
@@ -255,7 +256,7 @@ def test_estimate_grows_with_the_pixels_and_warns_once_for_a_large_pair():
     assert large.node_iterations == 16 * small.node_iterations
     assert small.seconds < large.seconds <= large.seconds_at_most
     assert warn_if_slow((64, 64), config) is None
-    with pytest.warns(UserWarning, match="will take about") as caught:
+    with pytest.warns(JacregNotice, match="will take about") as caught:
         assert warn_if_slow((4096, 4096), config).seconds > 60
     assert len(caught) == 1
 
