@@ -123,7 +123,7 @@ class OptimizeConfig(_Section):
         0.1, ge=1e-6, le=1e3, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
     )
     intensity_weight: float = Field(
-        1000.0, ge=0, le=1e6,
+        30000.0, ge=0, le=1e6,
         description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
     )
     plateau_threshold: float = Field(
