@@ -391,10 +391,11 @@ def decomposition_cost(size: int = 256, repeats: int = 10) -> dict[str, float]:
     a local-non-rigid iteration against the step (``node_velocity``) of global mode.
     """
     from jacreg.config import resolve
-    from jacreg.jacobian import evaluate, node_features, reference_fields
-    from jacreg.nullset import count_crossings, crossing_points, decompose, label_regions
-    from jacreg.optimize import identity_positions, node_velocity
-    from jacreg.preprocess import gaussian_blur
+    from jacreg.core.mesh import identity_positions
+    from jacreg.core.nullset import count_crossings, crossing_points, decompose, label_regions
+    from jacreg.core.objectives import evaluate, node_features, reference_fields
+    from jacreg.core.optimizer import node_velocity
+    from jacreg.core.preprocess import gaussian_blur
 
     ref, mat, _ = phantom_pair(size)
     config = resolve({"preset": "thesis"}).optimize

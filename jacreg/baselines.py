@@ -47,12 +47,12 @@ import cv2
 import numpy as np
 
 from .config import RunConfig
+from .core.mesh import Rendering, identity_positions
+from .core.nullset import count_crossings, label_regions, sign_classes
+from .core.objectives import determinant_map
+from .core.sampling import image_gradient
 from .errors import MissingExtraError, RunError
 from .io import to_uint8
-from .jacobian import determinant_map, image_gradient
-from .nullset import count_crossings, label_regions, sign_classes
-from .optimize import identity_positions
-from .render import Rendering
 from .schedule import CycleSummary, RegistrationResult, compute_metrics
 
 #: Settings of ``cv2.calcOpticalFlowFarneback`` (``levels`` is chosen per image size).

@@ -15,6 +15,13 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from .core.settings import (
+    CoreSettings,
+    MultiscaleSettings,
+    PreprocessSettings,
+    StepSettings,
+    StopSettings,
+)
 from .errors import ConfigError
 
 ApplyTo = Literal["both", "reference", "matching", "none"]
@@ -532,3 +539,22 @@ def reference_markdown() -> str:
     lines = ["| key | default | meaning |", "| --- | --- | --- |"]
     lines += [f"| `{key}` | `{default}` | {text} |" for key, default, text in reference_rows()]
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
+# the numerical core's plain settings
+
+
+def core_settings(config: RunConfig) -> CoreSettings:
+    """The settings the numerical core reads, as its frozen dataclasses (:mod:`jacreg.core`).
+
+    The one place where the config schema becomes the core's settings: each
+    section's fields carry over by name (``optimize`` is the core's step settings).
+    """
+    return CoreSettings(
+        mode=config.mode,
+        step=StepSettings.coerce(config.optimize),
+        stop=StopSettings.coerce(config.stop),
+        preprocess=PreprocessSettings.coerce(config.preprocess),
+        multiscale=MultiscaleSettings.coerce(config.multiscale),
+    )

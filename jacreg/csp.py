@@ -33,8 +33,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .jacobian import determinant_map, image_gradient
-from .render import mesh_triangles, triangle_batches
+from .core.mesh import mesh_triangles, triangle_batches
+from .core.objectives import determinant_map
+from .core.sampling import image_gradient
 
 #: Spatial area of one mesh triangle (half a pixel cell).
 TRIANGLE_AREA = 0.5

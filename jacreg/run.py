@@ -15,9 +15,9 @@ import numpy as np
 
 from . import __version__
 from .config import RunConfig, dump_yaml, load_config
+from .core.nullset import crossing_points, label_regions, sign_classes
 from .errors import ConfigError, JacregWarning
 from .io import read_field, read_pair, write_json, write_png
-from .nullset import crossing_points, label_regions, sign_classes
 from .outputs import staged_folder
 from .plots import (
     absolute_difference,

@@ -18,32 +18,45 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .config import OptimizeConfig, RunConfig, blur_schedule, resolve
-from .errors import ConfigError, JacregWarning
-from .io import check_field, check_pair
-from .jacobian import NodeFeatures, ReferenceFields, evaluate, node_features, reference_fields
-from .levels import (
-    downsample,
+from .config import RunConfig, blur_schedule, core_settings, resolve
+from .core.mesh import (
+    Rendering,
+    fold_fraction,
     full_size_labels,
     full_size_points,
-    information_scale,
-    level_factor,
-    level_settings,
-    level_shape,
-    level_stop,
+    identity_positions,
+    render,
     resample_positions,
 )
-from .metrics import (
+from .core.metrics import (
     endpoint_error,
     map_jacobian_min,
     mse,
     mutual_information,
     ncc,
 )
-from .nullset import Decomposition, crossing_points, decompose
-from .optimize import CycleResult, IterationRecord, fold_fraction, identity_positions, run_cycle
-from .preprocess import blur_pair, diffuse_pair
-from .render import Rendering, render
+from .core.nullset import Decomposition, crossing_points, decompose
+from .core.objectives import (
+    NodeFeatures,
+    ReferenceFields,
+    evaluate,
+    node_features,
+    reference_fields,
+)
+from .core.optimizer import CycleResult, IterationRecord, run_cycle
+from .core.preprocess import blur_pair, diffuse_pair
+from .core.pyramid import (
+    blur_settings,
+    downsample,
+    information_scale,
+    level_factor,
+    level_settings,
+    level_shape,
+    level_stop,
+)
+from .core.settings import StepSettings
+from .errors import ConfigError, JacregWarning
+from .io import check_field, check_pair
 
 CycleSolver = Callable[..., CycleResult]
 
@@ -150,22 +163,9 @@ def _progress_bar(enabled: bool, cycles: int):
     return tqdm(total=cycles, desc="jacreg", unit="cycle", leave=False, dynamic_ncols=True)
 
 
-def cycle_settings(config: RunConfig, blur: int) -> OptimizeConfig:
-    """The ``optimize`` section for one cycle.
-
-    With ``regularization.scale_with_blur`` the smoothing sigmas grow with the
-    cycle's blur: ``B`` passes of the 3x3 Gaussian have variance ``B / 2`` px^2,
-    so the regularizer is ``sqrt(sigma^2 + B / 2)`` wide, coarse at coarse cycles.
-    """
-    reg = config.optimize.regularization
-    if not reg.scale_with_blur or blur == 0:
-        return config.optimize
-    widened = {
-        name: float(np.sqrt(getattr(reg, name) ** 2 + blur / 2.0)) if getattr(reg, name) > 0
-        else 0.0
-        for name in ("fluid_sigma", "elastic_sigma")
-    }
-    return config.optimize.model_copy(update={"regularization": reg.model_copy(update=widened)})
+def cycle_settings(config: RunConfig, blur: int) -> StepSettings:
+    """The step settings for one cycle (:func:`jacreg.core.pyramid.blur_settings`)."""
+    return blur_settings(core_settings(config).step, blur)
 
 
 #: Cycle-end positions of at least this many bytes are kept on disk, not in memory.
@@ -214,10 +214,11 @@ def run_schedule(
     nodes' matching gradients; only the end state of each cycle is kept, so
     memory does not grow with the number of cycles. With
     ``multiscale.downsample`` a blurred cycle runs on a coarser mesh
-    (:mod:`jacreg.levels`); what is kept of it is converted to full size.
+    (:mod:`jacreg.core.pyramid`); what is kept of it is converted to full size.
     """
     schedule = blur_schedule(config)
-    diffused = diffuse_pair(reference, matching, config.preprocess)
+    core = core_settings(config)
+    diffused = diffuse_pair(reference, matching, core.preprocess)
     shape = reference.shape
     positions = None  # node positions on the current level's grid
     ends: list[CycleEnd] = []
@@ -226,7 +227,7 @@ def run_schedule(
     try:
         for index, blur in enumerate(schedule):
             pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
-            factor = level_factor(blur, shape, config.multiscale)
+            factor = level_factor(blur, shape, core.multiscale)
             level = level_shape(shape, factor)
             settings = level_settings(cycle_settings(config, blur), factor)
             fields = reference_fields(downsample(pre[0], level), settings)
@@ -244,7 +245,7 @@ def run_schedule(
                     bar.refresh()
 
             cycle = solver(
-                fields, nodes, positions, settings, level_stop(config.stop, factor), config.mode,
+                fields, nodes, positions, settings, level_stop(core.stop, factor), config.mode,
                 snapshot_every=config.output.snapshots, on_iteration=tick,
             )
             if first is None:
@@ -292,7 +293,7 @@ def _full_size_state(pre: tuple[np.ndarray, np.ndarray], positions: np.ndarray,
 
 
 def _objective_totals(outcome: ScheduleOutcome, positions: np.ndarray,
-                      config: OptimizeConfig) -> tuple[float, float]:
+                      config: StepSettings) -> tuple[float, float]:
     """SAD and total cost of the last cycle's objective with the nodes at ``positions``."""
     ev = evaluate(outcome.fields, outcome.nodes, positions, config)
     return float(np.abs(ev.det).sum()), float(ev.cost.sum())
@@ -350,8 +351,8 @@ def register(
     original = identity_positions(reference.shape)
     final = cycles[-1].positions
     # the objective's figures first, so the fields are freed before the rendering
-    sad_start, cost_start = _objective_totals(outcome, original, config.optimize)
-    sad_end, cost_end = _objective_totals(outcome, final, config.optimize)
+    sad_start, cost_start = _objective_totals(outcome, original, core_settings(config).step)
+    sad_end, cost_end = _objective_totals(outcome, final, core_settings(config).step)
     outcome.fields = outcome.nodes = None
     rendering = render(matching, final)
     history = []

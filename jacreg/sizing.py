@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import RunConfig, blur_schedule
+from .core.pyramid import level_factor, level_shape
 from .errors import JacregNotice
-from .levels import level_factor, level_shape
 
 #: Seconds per node-iteration of a whole run, by mode (see the module docstring).
 SECONDS_PER_NODE_ITERATION = {"global": 280e-9, "local-rigid": 430e-9,

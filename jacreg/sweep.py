@@ -103,9 +103,9 @@ import numpy as np
 import yaml
 
 from .config import RunConfig, all_keys, load_yaml, resolve, to_dict
+from .core.metrics import ncc
 from .errors import ConfigError, JacregError, MissingExtraError, OutputExistsError, UsageError
 from .io import read_image
-from .metrics import ncc
 from .montage import Axis, Cell, plot_montage
 from .outputs import (
     folder_lock,

@@ -12,9 +12,9 @@ import jacreg
 from jacreg import baselines
 from jacreg.baselines import SOLVERS, Flow, invert_field, pyramid_levels, warp
 from jacreg.cli import main
+from jacreg.core.mesh import identity_positions
+from jacreg.core.metrics import endpoint_error
 from jacreg.errors import MissingExtraError, RunError
-from jacreg.metrics import endpoint_error
-from jacreg.optimize import identity_positions
 
 from .conftest import sample_paths
 

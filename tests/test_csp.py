@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from jacreg.core.mesh import mesh_triangles
 from jacreg.csp import (
     TRIANGLE_AREA,
     continuous_scatterplot,
@@ -14,7 +15,6 @@ from jacreg.csp import (
     vertex_determinant,
 )
 from jacreg.io import read_image
-from jacreg.render import mesh_triangles
 
 from .conftest import SAMPLES
 

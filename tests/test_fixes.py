@@ -49,7 +49,7 @@ def test_nodes_stay_near_the_image():
 
 
 def test_adaptive_step_shrinks_reversing_nodes():
-    from jacreg.optimize import adapt_lengths
+    from jacreg.core.optimizer import adapt_lengths
 
     lengths = np.full((1, 3), 0.4, np.float32)
     step = np.array([[[1, 0], [1, 0], [0, 0]]], np.float32)

@@ -10,20 +10,11 @@ import pytest
 from scipy import ndimage
 
 from jacreg.config import OptimizeConfig
-from jacreg.jacobian import (
-    NGF_DELTA,
-    evaluate,
-    image_gradient,
-    node_features,
-    reference_fields,
-)
-from jacreg.nullset import count_regions, label_regions
-from jacreg.optimize import (
-    fold_guard,
-    identity_positions,
-    neighbour_term,
-    triangle_areas,
-)
+from jacreg.core.mesh import fold_guard, identity_positions, triangle_areas
+from jacreg.core.nullset import count_regions, label_regions
+from jacreg.core.objectives import NGF_DELTA, evaluate, node_features, reference_fields
+from jacreg.core.regularizers import neighbour_term
+from jacreg.core.sampling import image_gradient
 from jacreg.schedule import spilled
 
 
@@ -149,7 +140,7 @@ def test_local_neighbour_average_matches_a_direct_loop_with_boundary_nodes(froze
     class is replaced by its boundary node (zero velocity, distance weight only)."""
     from types import SimpleNamespace
 
-    from jacreg.nullset import Decomposition, crossing_fraction
+    from jacreg.core.nullset import Decomposition, crossing_fraction
 
     shape = (9, 11)
     rng = np.random.default_rng(8)
@@ -222,9 +213,9 @@ def test_spilled_arrays_equal_their_source_and_small_ones_stay(monkeypatch):
 @pytest.mark.parametrize("local", [False, True])
 def test_row_bands_do_not_change_any_result(monkeypatch, kind, local):
     """Bands of one or two rows give the same steps as a single band over the mesh."""
-    import jacreg.jacobian as jacobian
-    from jacreg.nullset import decompose
-    from jacreg.optimize import gradient_step, node_velocity
+    import jacreg.core.sampling as jacobian
+    from jacreg.core.nullset import decompose
+    from jacreg.core.optimizer import gradient_step, node_velocity
 
     ref, mat = _smooth_images((23, 17), seed=2)
     config = OptimizeConfig.model_validate({
@@ -262,7 +253,7 @@ def test_spilling_falls_back_to_memory_without_a_usable_temporary_directory(
 
 
 def test_complex_views_refuse_what_they_would_misread():
-    from jacreg.jacobian import as_complex
+    from jacreg.core.sampling import as_complex
 
     with pytest.raises(TypeError, match="float32"):
         as_complex(np.zeros((3, 4, 2)))
@@ -274,7 +265,7 @@ def test_class_smoothing_is_accurate_at_thin_classes():
     """Each class is blurred on its own, so isolated nodes keep float32 accuracy."""
     import cv2
 
-    from jacreg.optimize import smooth_field
+    from jacreg.core.regularizers import smooth_field
 
     rng = np.random.default_rng(11)
     classes = np.full((120, 120), -1, np.int8)

@@ -3,15 +3,15 @@
 import numpy as np
 
 from jacreg.config import OptimizeConfig
-from jacreg.jacobian import (
+from jacreg.core.mesh import identity_positions
+from jacreg.core.objectives import (
     NGF_DELTA,
     determinant_map,
     evaluate,
-    image_gradient,
     node_features,
     reference_fields,
 )
-from jacreg.optimize import identity_positions
+from jacreg.core.sampling import image_gradient
 
 
 def _ramps(a, b, c, e, shape=(16, 20)):

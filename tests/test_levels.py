@@ -6,20 +6,24 @@ import pytest
 
 import jacreg
 from jacreg.config import MultiscaleConfig, OptimizeConfig, StopConfig
-from jacreg.jacobian import evaluate, node_features, reference_fields
-from jacreg.levels import (
-    downsample,
+from jacreg.core.mesh import (
+    fold_fraction,
     full_size_labels,
     full_size_points,
+    identity_positions,
+    resample_displacement,
+    resample_positions,
+    triangle_areas,
+)
+from jacreg.core.objectives import evaluate, node_features, reference_fields
+from jacreg.core.preprocess import gaussian_blur
+from jacreg.core.pyramid import (
+    downsample,
     information_scale,
     level_factor,
     level_settings,
     level_stop,
-    resample_displacement,
-    resample_positions,
 )
-from jacreg.optimize import fold_fraction, identity_positions, triangle_areas
-from jacreg.preprocess import gaussian_blur
 
 
 @pytest.mark.parametrize(("blur", "shape", "sigma", "expected"), [

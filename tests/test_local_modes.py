@@ -8,16 +8,12 @@ from scipy import ndimage
 
 import jacreg
 from jacreg.config import OptimizeConfig, StopConfig
+from jacreg.core.mesh import identity_positions
+from jacreg.core.nullset import count_crossings, crossing_points, decompose, label_regions
+from jacreg.core.objectives import determinant_map, evaluate, node_features, reference_fields
+from jacreg.core.optimizer import node_velocity, run_cycle
+from jacreg.core.sampling import image_gradient
 from jacreg.io import read_image
-from jacreg.jacobian import (
-    determinant_map,
-    evaluate,
-    image_gradient,
-    node_features,
-    reference_fields,
-)
-from jacreg.nullset import count_crossings, crossing_points, decompose, label_regions
-from jacreg.optimize import identity_positions, node_velocity, run_cycle
 
 from .conftest import sample_paths
 
@@ -128,7 +124,7 @@ def test_modes_differ_and_region_counts_are_logged():
 
 
 def test_gaussian_smoothing_is_decoupled_by_sign_class():
-    from jacreg.optimize import smooth_field
+    from jacreg.core.regularizers import smooth_field
 
     classes = np.ones((20, 20), dtype=np.int8)
     classes[:, 10:] = -1

@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 
-from jacreg.metrics import endpoint_error, entropy, map_jacobian_min, mutual_information
-from jacreg.optimize import fold_fraction, identity_positions
-from jacreg.render import Rendering
+from jacreg.core.mesh import Rendering, fold_fraction, identity_positions
+from jacreg.core.metrics import endpoint_error, entropy, map_jacobian_min, mutual_information
 from jacreg.schedule import CycleSummary, RegistrationResult, as_config, compute_metrics
 
 SHAPE = (24, 20)

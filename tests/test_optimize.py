@@ -5,16 +5,10 @@ import pytest
 
 import jacreg
 from jacreg.config import OptimizeConfig, StopConfig
+from jacreg.core.mesh import fold_fraction, fold_guard, identity_positions, triangle_areas
+from jacreg.core.objectives import evaluate, node_features, reference_fields
+from jacreg.core.optimizer import SadOscillation, gradient_step
 from jacreg.io import read_image
-from jacreg.jacobian import evaluate, node_features, reference_fields
-from jacreg.optimize import (
-    SadOscillation,
-    fold_fraction,
-    fold_guard,
-    gradient_step,
-    identity_positions,
-    triangle_areas,
-)
 
 from .conftest import FAST, sample_paths
 
@@ -125,7 +119,7 @@ def test_every_mode_lowers_sad_on_every_32px_sample(mode):
 def test_fold_guard_halves_late_offenders_instead_of_stopping_them():
     """Halvings are counted per node: on a smooth shear every offending node gets away
     with a shorter step (a shared round counter stopped some 3000 nodes outright here)."""
-    from jacreg.optimize import fold_guard, identity_positions, triangle_areas
+    from jacreg.core.mesh import fold_guard, identity_positions, triangle_areas
 
     positions = identity_positions((64, 64))
     rows, cols = np.mgrid[0:64, 0:64]

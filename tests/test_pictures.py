@@ -13,11 +13,10 @@ import pytest
 from PIL import Image
 
 from jacreg import plots, run
+from jacreg.core.mesh import Rendering, identity_positions
+from jacreg.core.nullset import decompose, sign_classes
 from jacreg.errors import JacregNotice, JacregWarning
 from jacreg.montage import MAX_WIDTH, Axis, Cell, plot_montage, table_bands
-from jacreg.nullset import decompose, sign_classes
-from jacreg.optimize import identity_positions
-from jacreg.render import Rendering
 from jacreg.run import run_experiment, write_pictures
 from jacreg.schedule import CycleSummary, RegistrationResult, as_config
 from jacreg.sizing import estimate_run, warn_if_slow

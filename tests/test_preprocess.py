@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from jacreg.config import PreprocessConfig
-from jacreg.preprocess import blur_pair, diffuse_pair, gaussian_blur, perona_malik
+from jacreg.core.preprocess import blur_pair, diffuse_pair, gaussian_blur, perona_malik
 
 
 def _noisy_step(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

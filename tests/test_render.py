@@ -3,9 +3,8 @@
 import cv2
 import numpy as np
 
+from jacreg.core.mesh import FILL_VALUE, identity_positions, render
 from jacreg.io import read_image
-from jacreg.optimize import identity_positions
-from jacreg.render import FILL_VALUE, render
 
 from .conftest import sample_paths
 

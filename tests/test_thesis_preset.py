@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from jacreg.config import RunConfig, resolve
-from jacreg.jacobian import EIGHT_BIT_INFORMATION, image_gradient, node_features
-from jacreg.preprocess import perona_malik, relative_conductance
+from jacreg.core.objectives import EIGHT_BIT_INFORMATION, node_features
+from jacreg.core.preprocess import perona_malik, relative_conductance
+from jacreg.core.sampling import image_gradient
 from jacreg.schedule import register
 
 PHOTO = Path(__file__).parents[1] / "samples" / "32" / "photo_translation"

@@ -90,7 +90,7 @@ def test_fluid_sigma_1e300_is_one_line_with_exit_2(runner, write_config):
 
 def test_non_finite_positions_stop_the_run_with_exit_1(runner, write_config, tmp_path,
                                                        monkeypatch):
-    import jacreg.optimize as optimize
+    import jacreg.core.optimizer as optimize
 
     real = optimize.node_velocity
 

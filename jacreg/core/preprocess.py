@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .config import PreprocessConfig
+from .settings import PreprocessSettings
 
 
 def _edge_stop(magnitude: np.ndarray, conductance: float, function: str) -> np.ndarray:
@@ -115,7 +115,7 @@ def _applies(apply_to: str, which: str) -> bool:
 
 
 def diffuse_pair(
-    reference: np.ndarray, matching: np.ndarray, config: PreprocessConfig
+    reference: np.ndarray, matching: np.ndarray, config: PreprocessSettings
 ) -> tuple[np.ndarray, np.ndarray]:
     """Perona–Malik step of the preprocessing, applied as ``apply_to`` says."""
     pm = config.perona_malik

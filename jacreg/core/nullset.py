@@ -1,4 +1,4 @@
-"""Decomposition of the mesh along the Jacobian nullset (METHOD section 4).
+"""Decomposition of the mesh along the nullset of the determinant d (METHOD section 4).
 
 Nodes fall into three sign classes of their determinant: negative (-1),
 positive (+1) and near zero (0, ``|d| <= near_zero``). A mesh connection whose

@@ -1,6 +1,7 @@
-"""The Jacobian (determinant) field and the per-node cost it defines (METHOD section 2).
+"""The per-node objectives and their evaluation at the nodes (METHOD sections 2 and 9).
 
-For node ``k`` at position ``p`` the thesis's cost is ``|d_k(p)|`` with
+For node ``k`` at position ``p`` the thesis's cost is ``|d_k(p)|`` with the
+determinant of the gradient pair
 
     d_k(p) = R_x(p) * gM_k,y - R_y(p) * gM_k,x
 
@@ -8,69 +9,29 @@ where ``∇R(p)`` is bilinearly interpolated and ``gM_k = ∇M(x_k)`` is read on
 per cycle at the node's original pixel. The same machinery evaluates the two
 alternatives of METHOD section 9: the determinant of edge-normalised gradients
 and a normalised-gradient-field cost (``1 - cos^2``, see :func:`ngf_factors`).
+Each objective is a class behind the small interface of :class:`Objective`,
+chosen by its config name from :data:`OBJECTIVES`; adding one is a class and a
+registry entry.
 
-Gradients are central differences (``numpy.gradient``) in per-pixel units, or
-forward differences with ``optimize.gradient: forward`` (the thesis preset); the
-derivatives of the reference's gradient field are central differences of it
-either way.
-Interpolation is ``cv2.remap`` (bilinear, border replicated) of four-channel
-stacks: for 1, 3 and 4 channels OpenCV interpolates float maps in floating point
-(for 2 or 6 channels it would round the sub-pixel weights to 1/32 px).
+The derivatives of the reference's gradient field are central differences of
+it, whatever the image gradient (:func:`jacreg.core.sampling.image_gradient`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
-import cv2
 import numpy as np
 
-from .config import OptimizeConfig
-
-#: Objectives that are a (signed) determinant; their nullset decomposes the image.
-DETERMINANT_OBJECTIVES = ("determinant", "normalized-determinant")
-
-
-def image_gradient(image: np.ndarray, scheme: str = "central") -> tuple[np.ndarray, np.ndarray]:
-    """Gradient ``(I_x, I_y)`` in intensity per pixel.
-
-    Parameters
-    ----------
-    image : ndarray, shape (H, W)
-        Gray image.
-    scheme : {'central', 'forward'}
-        ``'central'``: central differences, one-sided at the border (``numpy.gradient``).
-        ``'forward'``: ``I(x + 1) - I(x)``, zero on the last column (``I_x``) and the
-        last row (``I_y``), where the forward neighbour is missing; the thesis's
-        gradients, which reach ``255 sqrt(2)`` on 8-bit images (METHOD section 2).
-
-    Returns
-    -------
-    grad_x, grad_y : ndarray, shape (H, W), float64
-    """
-    image = np.asarray(image, dtype=np.float64)
-    if scheme == "forward":
-        grad_x, grad_y = np.zeros_like(image), np.zeros_like(image)
-        np.subtract(image[:, 1:], image[:, :-1], out=grad_x[:, :-1])
-        np.subtract(image[1:], image[:-1], out=grad_y[:-1])
-        return grad_x, grad_y
-    grad_y, grad_x = np.gradient(image)
-    return grad_x, grad_y
-
-
-def edge_normalize(
-    grad_x: np.ndarray, grad_y: np.ndarray, eps: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Edge-normalised gradient ``g / sqrt(|g|^2 + eps^2)`` (length < 1, ~0 on plateaus)."""
-    norm = np.sqrt(grad_x * grad_x + grad_y * grad_y + eps * eps)
-    return grad_x / norm, grad_y / norm
+from .sampling import as_vectors, edge_normalize, image_gradient, row_bands, sample
+from .settings import StepSettings
 
 
 def determinant_map(
     ref_grad: tuple[np.ndarray, np.ndarray], mat_grad: tuple[np.ndarray, np.ndarray]
 ) -> np.ndarray:
-    """Jacobian distribution ``d(x) = R_x M_y - R_y M_x`` on the pixel grid."""
+    """Determinant of the gradient pair ``d(x) = R_x M_y - R_y M_x`` on the pixel grid."""
     return ref_grad[0] * mat_grad[1] - ref_grad[1] * mat_grad[0]
 
 
@@ -86,12 +47,12 @@ class ReferenceFields:
       (raw or edge-normalised), the intensity, and the scale ``s`` with
       ``grad R = s G`` (1 for the raw gradient, ``sqrt(|grad R|^2 + eps^2)`` for
       the edge-normalised one), so the raw gradient needs no channels of its own;
-    - ``jacobian``: ``(dG_x/dx, dG_x/dy, dG_y/dx, dG_y/dy)``, i.e. the gradients
+    - ``derivatives``: ``(dG_x/dx, dG_x/dy, dG_y/dx, dG_y/dy)``, i.e. the gradients
       of ``G_x`` and ``G_y`` as complex numbers ``grad G_x``, ``grad G_y``.
     """
 
     values: np.ndarray  # (H, W, 4) float32
-    jacobian: np.ndarray  # (H, W, 4) float32
+    derivatives: np.ndarray  # (H, W, 4) float32
 
 
 @dataclass(frozen=True)
@@ -102,7 +63,7 @@ class NodeFeatures:
     m_y: np.ndarray
     value: np.ndarray  # preprocessed matching intensity M(x_k)
     grad_norm: np.ndarray  # |∇M(x_k)| of the raw gradient (information weight)
-    information_scale: float = 1.0  # factor on |gM| / |d| (downsampled levels: jacreg.levels)
+    information_scale: float = 1.0  # factor on |gM| / |d| (downsampled levels: jacreg.core.pyramid)
 
     @cached_property
     def m_conj(self) -> np.ndarray:
@@ -122,21 +83,28 @@ class Evaluation:
     free: np.ndarray | None  # bool (H, W): nodes exempt from own motion (plateaus), or None
 
 
+def objective_of(settings: StepSettings) -> Objective:
+    """The :class:`Objective` that ``settings.objective`` names (see :data:`OBJECTIVES`)."""
+    try:
+        return OBJECTIVES[settings.objective]
+    except KeyError:
+        raise ValueError(f"unknown objective {settings.objective!r}; one of "
+                         f"{', '.join(OBJECTIVES)}") from None
+
+
 def objective_gradient(
-    image: np.ndarray, config: OptimizeConfig
+    image: np.ndarray, config: StepSettings
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(I_x, I_y, G_x, G_y)``: the raw gradient and the one the objective uses.
 
     ``G`` is the raw gradient for the thesis's determinant, the edge-normalised
-    one for the normalised determinant and the NGF cost.
+    one for the normalised determinant and the NGF cost (:meth:`Objective.gradient`).
     """
     raw_x, raw_y = image_gradient(image, config.gradient)
-    if config.objective == "determinant":
-        return raw_x, raw_y, raw_x, raw_y
-    return (raw_x, raw_y, *edge_normalize(raw_x, raw_y, config.edge_eps))
+    return (raw_x, raw_y, *objective_of(config).gradient(raw_x, raw_y, config))
 
 
-def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> ReferenceFields:
+def reference_fields(reference: np.ndarray, config: StepSettings) -> ReferenceFields:
     """Precompute the reference fields the objective samples at sub-pixel positions.
 
     The float32 stacks are filled one channel at a time, so no float64 copy of
@@ -145,14 +113,11 @@ def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> Reference
     ref_x, ref_y, g_x, g_y = objective_gradient(reference, config)
     values = np.empty((*reference.shape, 4), dtype=np.float32)
     values[..., 0], values[..., 1], values[..., 2] = g_x, g_y, reference
-    if config.objective == "determinant":
-        values[..., 3] = 1.0
-    else:
-        values[..., 3] = np.sqrt(ref_x * ref_x + ref_y * ref_y + config.edge_eps ** 2)
-    jacobian = np.empty_like(values)
-    jacobian[..., 1], jacobian[..., 0] = np.gradient(g_x)  # d/dy, d/dx
-    jacobian[..., 3], jacobian[..., 2] = np.gradient(g_y)
-    return ReferenceFields(values, jacobian)
+    values[..., 3] = objective_of(config).gradient_scale(ref_x, ref_y, config)
+    derivatives = np.empty_like(values)
+    derivatives[..., 1], derivatives[..., 0] = np.gradient(g_x)  # d/dy, d/dx
+    derivatives[..., 3], derivatives[..., 2] = np.gradient(g_y)
+    return ReferenceFields(values, derivatives)
 
 
 #: ``w_info = |gM| / |d|`` in 8-bit units relative to the [0, 1] scale: ``|gM|`` grows
@@ -160,11 +125,11 @@ def reference_fields(reference: np.ndarray, config: OptimizeConfig) -> Reference
 EIGHT_BIT_INFORMATION = 1.0 / 255.0
 
 
-def node_features(matching: np.ndarray, config: OptimizeConfig,
+def node_features(matching: np.ndarray, config: StepSettings,
                   information_scale: float = 1.0) -> NodeFeatures:
     """Read every node's matching gradient (and intensity) at its original pixel.
 
-    ``information_scale`` is the level's factor on ``w_info`` (:mod:`jacreg.levels`);
+    ``information_scale`` is the level's factor on ``w_info`` (:mod:`jacreg.core.pyramid`);
     with ``regularization.information_unit: 8-bit`` (the thesis preset) it is
     multiplied by :data:`EIGHT_BIT_INFORMATION`, so ``w_info`` is the thesis's.
     """
@@ -180,48 +145,11 @@ def node_features(matching: np.ndarray, config: OptimizeConfig,
     )
 
 
-def sample(fields: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a ``(H, W, C)`` field at ``(H, W, 2)`` positions (x, y)."""
-    # a two-channel float map is what remap reads natively: no copies of x and y
-    return cv2.remap(
-        fields,
-        np.ascontiguousarray(positions, dtype=np.float32),
-        None,
-        interpolation=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-
-
-def as_complex(vectors: np.ndarray) -> np.ndarray:
-    """View ``(H, W, 2)`` float32 (x, y) as ``(H, W)`` complex64 ``x + iy`` (no copy)."""
-    if vectors.dtype != np.float32 or vectors.shape[-1:] != (2,):
-        # a view reinterprets bytes: any other dtype or layout would give garbage
-        raise TypeError(f"expected (..., 2) float32 vectors, got {vectors.dtype} "
-                        f"{vectors.shape}")
-    return vectors.view(np.complex64)[..., 0]
-
-
-def as_vectors(values: np.ndarray) -> np.ndarray:
-    """View an ``(H, W)`` complex64 array as ``(H, W, 2)`` float32 (x, y) (no copy)."""
-    return values[..., None].view(np.float32)
-
-
-#: Nodes per band of the banded evaluation: a band's temporaries (about 100 bytes
-#: per node) then stay in the core's cache instead of streaming through memory.
-BAND_NODES = 1 << 15
-
-
-def row_bands(shape: tuple[int, int]) -> list[slice]:
-    """Consecutive row slices of about :data:`BAND_NODES` nodes covering ``shape``."""
-    rows = max(1, BAND_NODES // max(1, shape[1]))
-    return [slice(start, min(start + rows, shape[0])) for start in range(0, shape[0], rows)]
-
-
 def evaluate(
     fields: ReferenceFields,
     nodes: NodeFeatures,
     positions: np.ndarray,
-    config: OptimizeConfig,
+    config: StepSettings,
     *,
     direction_only: bool = False,
 ) -> Evaluation:
@@ -314,7 +242,7 @@ def evaluate_rows(
     nodes: NodeFeatures,
     rows: slice,
     positions: np.ndarray,
-    config: OptimizeConfig,
+    config: StepSettings,
     *,
     direction_only: bool = False,
 ) -> Evaluation:
@@ -327,29 +255,21 @@ def evaluate_rows(
     loops over a trailing axis of length 2.
     """
     values = sample(fields.values, positions)  # (h, W, 4): G_x, G_y, R, s
-    jac = sample(fields.jacobian, positions).view(np.complex64)  # (h, W, 2): grad G_x, G_y
+    # (h, W, 2) complex: grad G_x, grad G_y
+    derivs = sample(fields.derivatives, positions).view(np.complex64)
     gradient = values.view(np.complex64)[..., 0]  # G = G_x + i G_y
     m_x, m_y = nodes.m_x[rows], nodes.m_y[rows]
     # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det
     product = gradient * nodes.m_conj[rows]
-    determinant = config.objective in DETERMINANT_OBJECTIVES
-    det = cost = None
-    if determinant or not direction_only:
+    objective = objective_of(config)
+    det = None
+    if objective.signed or not direction_only:
         det = _rounded_to_zero(np.negative(product.imag), product)
     # the cost gradient is a grad G_x + b grad G_y (+ the intensity term): per-node real
     # factors a, b, so that each complex vector is touched once
-    if determinant:  # grad |d| = sign(d) (m_y grad G_x - m_x grad G_y)
-        sign = np.sign(det)
-        if not direction_only:
-            cost = np.abs(det)
-        factor_a, factor_b = sign * m_y, sign * m_x
-        np.negative(factor_b, out=factor_b)
-    else:  # ngf: see ngf_factors
-        ngf_cost, factor_a, factor_b = ngf_factors(gradient, m_x, m_y)
-        if not direction_only:
-            cost = ngf_cost
-    grad = jac[..., 0] * factor_a
-    grad += jac[..., 1] * factor_b
+    cost, factor_a, factor_b = objective.cost_factors(gradient, m_x, m_y, det, direction_only)
+    grad = derivs[..., 0] * factor_a
+    grad += derivs[..., 1] * factor_b
     free = None
     scale = values[..., 3]
     if config.intensity_weight > 0:  # + w (R - M)^2, gradient 2 w (R - M) s G
@@ -373,3 +293,134 @@ def evaluate_rows(
         inverse[free] = 0.0
     direction = np.multiply(grad, inverse, out=grad)
     return Evaluation(det=det, cost=cost, direction=direction, free=free)
+
+
+# ---------------------------------------------------------------------------
+# the objectives
+
+
+class Objective:
+    """A per-node cost ``c_k(p)``: what the evaluation, the cycle and the pyramid ask of it.
+
+    An objective sees the reference gradient ``G`` at the node's position (complex,
+    ``G_x + i G_y``) and the node's own matching gradient ``m``; it chooses which
+    gradient ``G`` is (:meth:`gradient`) and returns its cost with the factors
+    ``a, b`` of the cost's gradient ``a grad G_x + b grad G_y`` (:meth:`cost_factors`).
+    The intensity term ``w (R(p) - M_k)^2`` is added by the evaluation, whatever
+    the objective.
+
+    Attributes
+    ----------
+    signed : bool
+        The cost is ``|d|`` of the signed determinant ``d`` (which the cost's
+        gradient needs even when only the direction is asked for).
+    unit_power : int
+        The cost is in (intensity per pixel) ** ``unit_power``: 2 for the raw
+        determinant, 0 for the edge-normalised objectives (no unit). A level
+        downsampled by ``f`` converts the cost's thresholds and weights by
+        ``f ** unit_power`` (:meth:`at_level`).
+    """
+
+    signed = False
+    unit_power = 0
+
+    def gradient(self, raw_x: np.ndarray, raw_y: np.ndarray, config: StepSettings
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """The gradient ``G`` the cost uses, from the raw image gradient (edge-normalised)."""
+        return edge_normalize(raw_x, raw_y, config.edge_eps)
+
+    def gradient_scale(self, raw_x: np.ndarray, raw_y: np.ndarray, config: StepSettings
+                       ) -> np.ndarray | float:
+        """The scale ``s`` with ``grad R = s G`` (for the intensity term and the plateaus)."""
+        return np.sqrt(raw_x * raw_x + raw_y * raw_y + config.edge_eps ** 2)
+
+    def cost_factors(self, gradient: np.ndarray, m_x: np.ndarray, m_y: np.ndarray,
+                     det: np.ndarray | None, direction_only: bool
+                     ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """Per-node cost (None when ``direction_only``) and the factors ``a, b`` of its gradient.
+
+        ``gradient`` is ``G`` at the nodes' positions (complex), ``m_x, m_y`` the
+        nodes' own gradients, ``det`` the signed determinant (None only when
+        ``direction_only`` and the objective is not :attr:`signed`).
+        """
+        raise NotImplementedError
+
+    def at_level(self, config: StepSettings, factor: int) -> StepSettings:
+        """The step settings converted to the pixels of a level downsampled by ``factor``.
+
+        Lengths shrink by ``f`` (step, smoothing sigmas); gradients, measured per
+        pixel, grow by ``f`` (edge eps, plateau threshold). The cost's damping,
+        near-zero threshold and the weight of the intensity term beside it grow
+        by ``f ** unit_power``. (The conversions use the nominal ``f``; when a
+        side does not divide by ``f`` the grid's true ratio differs by less than
+        ``f / side``.)
+        """
+        if factor == 1:
+            return config
+        config = StepSettings.coerce(config)
+        reg = config.regularization
+        changes = {
+            "step": config.step / factor,
+            "edge_eps": config.edge_eps * factor,
+            "plateau_threshold": config.plateau_threshold * factor,
+            "regularization": replace(reg, fluid_sigma=reg.fluid_sigma / factor,
+                                      elastic_sigma=reg.elastic_sigma / factor),
+        }
+        if self.unit_power:
+            unit = factor ** self.unit_power
+            changes.update(damping=config.damping * unit, near_zero=config.near_zero * unit,
+                           intensity_weight=config.intensity_weight * unit)
+        return replace(config, **changes)
+
+    def information_scale(self, factor: int) -> float:
+        """Factor that keeps the information weight ``|gM| / |d|`` in step with the distance weight.
+
+        Both must scale as ``1 / length`` (``f`` at a level of factor ``f``).
+        ``|gM|`` grows by ``f`` and the cost by ``f ** unit_power``.
+        """
+        return float(factor ** self.unit_power)
+
+
+class NormalizedDeterminant(Objective):
+    """``|d|`` of the edge-normalised gradients: the determinant without intensity units."""
+
+    signed = True
+
+    def cost_factors(self, gradient, m_x, m_y, det, direction_only):
+        # grad |d| = sign(d) (m_y grad G_x - m_x grad G_y)
+        sign = np.sign(det)
+        cost = None if direction_only else np.abs(det)
+        factor_a, factor_b = sign * m_y, sign * m_x
+        np.negative(factor_b, out=factor_b)
+        return cost, factor_a, factor_b
+
+
+class Determinant(NormalizedDeterminant):
+    """The thesis's ``|d|`` of the raw gradients (units: intensity^2 per px^2)."""
+
+    unit_power = 2
+
+    def gradient(self, raw_x, raw_y, config):
+        return raw_x, raw_y
+
+    def gradient_scale(self, raw_x, raw_y, config):
+        return 1.0
+
+
+class NormalizedGradientField(Objective):
+    """The NGF cost ``1 - cos^2`` with a sign-invariant minimum (see :func:`ngf_factors`)."""
+
+    def cost_factors(self, gradient, m_x, m_y, det, direction_only):
+        cost, factor_a, factor_b = ngf_factors(gradient, m_x, m_y)
+        return (None if direction_only else cost), factor_a, factor_b
+
+
+#: The objectives by their config name (``optimize.objective``).
+OBJECTIVES: dict[str, Objective] = {
+    "determinant": Determinant(),
+    "normalized-determinant": NormalizedDeterminant(),
+    "ngf": NormalizedGradientField(),
+}
+
+#: Objectives that are a (signed) determinant; their nullset decomposes the image.
+DETERMINANT_OBJECTIVES = tuple(name for name, item in OBJECTIVES.items() if item.signed)

@@ -1,0 +1,334 @@
+"""One optimization cycle at a fixed blur count (METHOD sections 3 and 5).
+
+All functions work on whole ``(H, W)`` / ``(H, W, 2)`` arrays: there is no
+Python loop over nodes, only over the eight neighbour directions and over
+bands of rows (:func:`jacreg.core.sampling.row_bands`). The step is bound by memory
+bandwidth, not arithmetic, so the stages that make many temporaries (the RK4
+stages, the neighbour term, the triangle areas) run band by band, each band's
+temporaries small enough to stay in the core's cache, and 2-vectors are
+complex numbers ``x + iy`` so that a vector operation is one pass over
+contiguous memory.
+
+    p_k(t+1) = p_k(t) + v_k(t)
+    v_k(t)   = g_k(t) + lambda * r_k(t)
+    g_k(t)   = w_d * h * RK4_k(p_k(t))
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import RunError
+from .couplings import coupling_of
+from .mesh import _clip_inside, fold_guard, shift_by_identity
+from .nullset import Decomposition, count_crossings, decompose
+from .nullset import count_regions as region_count
+from .objectives import Evaluation, NodeFeatures, ReferenceFields, evaluate, evaluate_rows
+from .regularizers import regularizer_of, smooth_field
+from .sampling import as_complex, as_vectors, row_bands
+from .settings import StepSettings, StopSettings
+
+
+def damping_weight(cost: np.ndarray, d_ref: float) -> np.ndarray:
+    """Determinant damping ``w_d = min(|d| / d_ref, 1)`` (1 everywhere when ``d_ref = 0``)."""
+    d_ref = np.float32(d_ref)  # a positive d_ref below float32's range is 0 here
+    if d_ref <= 0:
+        return np.ones_like(cost)
+    return np.minimum(cost / d_ref, np.float32(1.0))
+
+
+def gradient_step(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    positions: np.ndarray,
+    current: Evaluation,
+    config: StepSettings,
+    lengths: np.ndarray | None = None,
+) -> np.ndarray:
+    """Each node's own step ``g = w_d * h * RK4(p)`` of the unit descent field.
+
+    One classical Runge–Kutta-4 step of the normalised direction field, so that
+    ``h`` is a length in pixels; ``current`` is the evaluation at ``positions``
+    (the RK4 stage ``k1``), passed in because the caller has it already.
+    ``lengths`` (H, W) gives each node its own ``h`` (adaptive steps); default
+    ``config.step`` for all.
+    """
+    shape = positions.shape[:2]
+    positions = np.ascontiguousarray(positions, dtype=np.float32)
+    weight = damping_weight(current.cost, config.damping)
+    if current.free is not None:
+        weight[current.free] = 0.0
+    weight *= np.float32(1.0 / 6.0)
+    step = np.empty((*shape, 2), dtype=np.float32)
+    # RK4 of one node needs only that node's data: run it band by band, so that the
+    # stages' temporaries stay in cache and never exist for the whole mesh at once
+    for rows in row_bands(shape):
+        h = np.float32(config.step) if lengths is None else lengths[rows]
+        start = as_complex(positions[rows])
+        k1 = as_complex(np.ascontiguousarray(current.direction[rows], dtype=np.float32))
+        stage = (fields, nodes, rows, start, config)
+        k2 = _stage_direction(*stage, k1, h / np.float32(2.0))
+        k3 = _stage_direction(*stage, k2, h / np.float32(2.0))
+        rk4 = np.add(k2, k3, out=k2)  # (k1 + 2 k2 + 2 k3 + k4) / 6, in place
+        rk4 *= np.float32(2.0)
+        rk4 += k1
+        rk4 += _stage_direction(*stage, k3, h)
+        rk4 *= weight[rows] * h
+        step[rows] = as_vectors(rk4)
+    return step
+
+
+def _stage_direction(fields, nodes, rows, start, config, direction, length) -> np.ndarray:
+    """Unit direction (complex) of the nodes of ``rows`` at ``start + length * direction``."""
+    probe = direction * length
+    probe += start
+    return evaluate_rows(fields, nodes, rows, as_vectors(probe), config,
+                         direction_only=True).direction
+
+
+#: Adaptive steps: shrink a node's h by this when its step reverses, grow it while it does not.
+STEP_SHRINK, STEP_GROW = np.float32(0.5), np.float32(1.2)
+
+
+def adapt_lengths(lengths: np.ndarray, step: np.ndarray, previous: np.ndarray,
+                  h_max: float) -> np.ndarray:
+    """Per-node step lengths, Rprop-style: halve where the step reversed, else grow to ``h_max``.
+
+    A node that oscillates around its optimum (the thesis's "restless" mesh)
+    takes ever shorter steps; one still travelling keeps the full length.
+    """
+    turn = (as_complex(step) * np.conjugate(as_complex(previous))).real  # step . previous
+    grown = np.minimum(lengths * STEP_GROW, np.float32(h_max))
+    return np.where(turn < 0, lengths * STEP_SHRINK, np.where(turn > 0, grown, lengths))
+
+
+# ---------------------------------------------------------------------------
+# the cycle loop
+
+
+@dataclass
+class IterationRecord:
+    """Logged figures of one iteration (one row of ``sad.csv``)."""
+
+    iteration: int
+    sad: float
+    md: float
+    mad: float
+    cost: float
+    mean_step: float
+    regions: int
+    crossings: int
+
+
+@dataclass
+class CycleResult:
+    """What one cycle at a fixed blur count produced."""
+
+    positions: np.ndarray
+    records: list[IterationRecord]
+    stop_reason: str
+    det_initial: np.ndarray
+    det_final: np.ndarray
+    decomposition_initial: Decomposition
+    decomposition_final: Decomposition
+    snapshots: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    optimize_time_s: float = 0.0
+
+    @property
+    def iterations(self) -> int:
+        """Iterations carried out (the row at iteration 0 is the starting state)."""
+        return self.records[-1].iteration if self.records else 0
+
+
+class SadOscillation:
+    """The thesis's "confidential check" (METHOD section 5).
+
+    Counts iterations whose total cost rises above the previous iteration's and
+    reports a stop once the count exceeds ``patience``.
+    """
+
+    def __init__(self, stop: StopSettings, initial_cost: float) -> None:
+        self.stop = stop
+        self.previous = initial_cost
+        self.rises = 0
+
+    def update(self, iteration: int, cost: float, mean_step: float) -> str | None:
+        """Feed one iteration; return the stop reason, or None to go on."""
+        if cost > self.previous:
+            self.rises += 1
+        self.previous = cost
+        if self.rises > self.stop.patience:
+            return "sad-oscillation"
+        if mean_step < self.stop.tol:
+            return "converged"
+        if iteration >= self.stop.max_iterations:
+            return "max-iterations"
+        return None
+
+
+def _record(iteration: int, ev: Evaluation, mean_step: float, classes: np.ndarray,
+            with_regions: bool) -> IterationRecord:
+    regions = region_count(classes) if with_regions else 0
+    abs_det = np.abs(ev.det)
+    return IterationRecord(
+        iteration=iteration,
+        sad=float(abs_det.sum(dtype=np.float64)),
+        md=float(np.median(ev.det)),
+        mad=float(np.median(abs_det)),
+        cost=float(ev.cost.sum(dtype=np.float64)),
+        mean_step=mean_step,
+        regions=regions,
+        crossings=count_crossings(classes),
+    )
+
+
+def _non_finite_message(iteration: int, velocity: np.ndarray) -> str:
+    """The one-line reason for stopping a run whose node positions became NaN or infinite."""
+    bad = int(np.count_nonzero(~np.isfinite(velocity).all(axis=-1)))
+    return (f"the node positions became non-finite (NaN or infinite) at iteration "
+            f"{iteration} of a cycle, at {bad} node(s); lower optimize.intensity_weight, "
+            "optimize.regularization.weight or optimize.step")
+
+
+def run_cycle(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    positions: np.ndarray,
+    config: StepSettings,
+    stop: StopSettings,
+    mode: str = "global",
+    *,
+    snapshot_every: int = 0,
+    on_iteration: Callable[[IterationRecord], None] | None = None,
+    count_regions: bool = True,
+) -> CycleResult:
+    """Move the nodes until the stopping rule fires (one multi-scale cycle).
+
+    Parameters
+    ----------
+    fields, nodes :
+        The preprocessed reference's fields and the nodes' matching features.
+    positions : ndarray, shape (H, W, 2)
+        Start positions (x, y); velocity starts at zero.
+    config, stop : StepSettings, StopSettings
+        The step and the stopping rule (config sections ``optimize`` and ``stop``).
+    mode : {'global', 'local-rigid', 'local-non-rigid'}
+        Regularization over the whole mesh, or decoupled along the nullset
+        (frozen at the cycle start, or recomputed every iteration); a key of
+        :data:`jacreg.core.couplings.COUPLINGS`.
+    snapshot_every : int
+        Keep a copy of the positions every N iterations (0: none).
+    on_iteration : callable, optional
+        Called with each :class:`IterationRecord` (progress bars, logging).
+
+    Returns
+    -------
+    CycleResult
+    """
+    import time
+
+    positions = positions.astype(np.float32, copy=True)
+    current = evaluate(fields, nodes, positions, config)
+    decomposition = decompose(current.det, positions, config.near_zero)
+    first = decomposition
+    coupling = coupling_of(mode)
+    records = [_record(0, current, 0.0, decomposition.classes, count_regions)]
+    snapshots = [(0, positions.copy())] if snapshot_every else []
+    rule = SadOscillation(stop, records[0].cost)
+    det_initial = current.det  # evaluations are new arrays: a reference stays frozen
+    started = time.perf_counter()
+    iteration = 0
+    reason = "max-iterations"
+    lengths = None
+    if config.adaptive_step:
+        lengths = np.full(positions.shape[:2], config.step, np.float32)
+    previous = None
+    classes = decomposition.classes
+    while True:
+        iteration += 1
+        decomposition = coupling.iteration_decomposition(
+            decomposition, iteration, current, positions, classes, config.near_zero)
+        step = gradient_step(fields, nodes, positions, current, config, lengths)
+        if lengths is not None:
+            if previous is not None:
+                lengths = adapt_lengths(lengths, step, previous, config.step)
+            previous = step
+        velocity = node_velocity(fields, nodes, positions, current, config,
+                                 decomposition if coupling.decoupled else None, step=step)
+        positions = positions + velocity
+        current = evaluate(fields, nodes, positions, config)
+        mean_step = float(np.mean(np.abs(as_complex(velocity)), dtype=np.float64))
+        if not np.isfinite(mean_step):  # one NaN or inf node makes the mean non-finite
+            raise RunError(_non_finite_message(iteration, velocity))
+        classes = coupling.classes_after(current, decomposition, config.near_zero)
+        record = _record(iteration, current, mean_step, classes, count_regions)
+        records.append(record)
+        if on_iteration is not None:
+            on_iteration(record)
+        if snapshot_every and iteration % snapshot_every == 0:
+            snapshots.append((iteration, positions.copy()))
+        verdict = rule.update(iteration, record.cost, mean_step)
+        if verdict is not None:
+            reason = verdict
+            break
+    elapsed = time.perf_counter() - started
+    final = coupling.final_decomposition(current, positions, classes, decomposition,
+                                         config.near_zero)
+    return CycleResult(
+        positions=positions,
+        records=records,
+        stop_reason=reason,
+        det_initial=det_initial,
+        det_final=current.det.copy(),
+        decomposition_initial=first,
+        decomposition_final=final,
+        snapshots=snapshots,
+        optimize_time_s=elapsed,
+    )
+
+
+def node_velocity(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    positions: np.ndarray,
+    current: Evaluation,
+    config: StepSettings,
+    decomposition: Decomposition | None,
+    step: np.ndarray | None = None,
+) -> np.ndarray:
+    """The velocity ``v = g + lambda r`` of every node for one iteration.
+
+    Then, as configured: Gaussian smoothing of the velocity (fluid) and of the
+    resulting displacement (elastic); nodes are kept near the image (``keep_inside``);
+    the fold guard. ``decomposition`` is None in global mode; otherwise neighbours across
+    the nullset are decoupled.
+    ``step`` is the nodes' own steps ``g`` if the caller computed them already.
+    """
+    reg = config.regularization
+    if step is None:
+        step = gradient_step(fields, nodes, positions, current, config)
+    regularizer = regularizer_of(config)
+    if reg.weight > 0 and regularizer.couples:
+        velocity = regularizer.term(step, positions, current, nodes, config, decomposition)
+        velocity *= np.float32(reg.weight)
+        velocity += step
+    else:
+        velocity = step.copy()  # the caller may keep ``step``; the rest works in place
+    classes = decomposition.classes if decomposition is not None else None
+    velocity = smooth_field(velocity, reg.fluid_sigma, classes)
+    if reg.elastic_sigma > 0:
+        velocity += positions
+        shift_by_identity(velocity, -1)  # the displacement the step leads to, smoothed
+        target = smooth_field(velocity, reg.elastic_sigma, classes)
+        shift_by_identity(target, 1)
+    else:
+        target = np.add(velocity, positions, out=velocity)
+    if config.keep_inside:
+        target = _clip_inside(target)
+    velocity = np.subtract(target, positions, out=target)
+    if config.fold_guard:
+        velocity = fold_guard(positions, velocity)
+    return velocity

@@ -1,0 +1,99 @@
+"""Coarse cycles on a downsampled mesh (``multiscale.downsample``).
+
+A cycle at blur count ``B`` sees images smoothed by a Gaussian of variance
+``B / 2`` px^2: finer detail than that is gone, so a mesh with one node per
+pixel spends most of its work on nodes that carry the same information as
+their neighbours. With ``downsample`` on, such a cycle runs on the pair
+reduced by a power of two ``f`` (area averaging), one node per coarse pixel,
+as long as at least ``downsample_sigma`` coarse pixels of blur remain. The node
+state passes between levels as a displacement field, resampled and rescaled;
+every length and unit of the objective is converted, so that a coarse cycle
+optimizes the same cost as the full-size one, with steps of the same length in
+pixels of the image.
+
+This is not in the thesis (whose mesh always has a node per pixel): the
+``thesis`` preset switches it off.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+
+from .objectives import objective_of
+from .settings import MultiscaleSettings, StepSettings, StopSettings
+
+#: A coarse mesh keeps at least this many nodes along its shorter side.
+MIN_LEVEL_SIZE = 32
+
+
+def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettings) -> int:
+    """Downsampling factor (a power of two, 1 = full size) of a cycle at blur count ``blur``.
+
+    The largest ``f`` with ``sqrt(blur / 2) / f >= downsample_sigma`` and a
+    coarse mesh of at least :data:`MIN_LEVEL_SIZE` nodes per side.
+    """
+    if not multiscale.downsample:
+        return 1
+    sigma = np.sqrt(blur / 2.0)
+    factor = 1
+    while (sigma / (2 * factor) >= multiscale.downsample_sigma
+           and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
+        factor *= 2
+    return factor
+
+
+def level_shape(shape: tuple[int, int], factor: int) -> tuple[int, int]:
+    """Mesh shape ``(H // f, W // f)`` of a level."""
+    return shape[0] // factor, shape[1] // factor
+
+
+def level_settings(config: StepSettings, factor: int) -> StepSettings:
+    """The step settings converted to the pixels of a level downsampled by ``factor``.
+
+    Each objective knows its units (:meth:`jacreg.core.objectives.Objective.at_level`).
+    """
+    return objective_of(config).at_level(config, factor)
+
+
+def information_scale(config: StepSettings, factor: int) -> float:
+    """Factor on the information weight ``|gM| / |d|`` at a level of factor ``factor``.
+
+    See :meth:`jacreg.core.objectives.Objective.information_scale`.
+    """
+    return objective_of(config).information_scale(factor)
+
+
+def level_stop(stop: StopSettings, factor: int) -> StopSettings:
+    """The stopping rule at a level: ``tol`` is a mean step in image pixels."""
+    return stop if factor == 1 else replace(StopSettings.coerce(stop), tol=stop.tol / factor)
+
+
+def blur_settings(config: StepSettings, blur: int) -> StepSettings:
+    """The step settings of a cycle at blur count ``blur``.
+
+    With ``regularization.scale_with_blur`` the smoothing sigmas grow with the
+    cycle's blur: ``B`` passes of the 3x3 Gaussian have variance ``B / 2`` px^2,
+    so the regularizer is ``sqrt(sigma^2 + B / 2)`` wide, coarse at coarse cycles.
+    """
+    reg = config.regularization
+    if not reg.scale_with_blur or blur == 0:
+        return config
+    config = StepSettings.coerce(config)
+    widened = {
+        name: float(np.sqrt(getattr(reg, name) ** 2 + blur / 2.0)) if getattr(reg, name) > 0
+        else 0.0
+        for name in ("fluid_sigma", "elastic_sigma")
+    }
+    return replace(config, regularization=replace(config.regularization, **widened))
+
+
+def downsample(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """``image`` area-averaged to ``shape`` (returned as is when it has that shape)."""
+    if image.shape[:2] == tuple(shape):
+        return image
+    return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+
+

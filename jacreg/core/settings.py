@@ -1,0 +1,164 @@
+"""Plain settings of the numerical core: small frozen dataclasses, no schema library.
+
+The attribute names are those of the config keys (``optimize.step`` is
+``StepSettings.step``, ``optimize.regularization.weight`` is
+``StepSettings.regularization.weight``), so the config layer converts a
+validated config in one place (:func:`jacreg.config.core_settings`) and the
+core never sees the user-facing schema. Defaults are the config's defaults.
+The core reads these by attribute only, so any object with the same
+attributes works too; :meth:`StepSettings.coerce` turns one into the dataclass
+where a copy with changes is made (:func:`dataclasses.replace`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+#: The thesis's determinant threshold of 1 on a 0..255 scale, on the [0, 1] scale used here.
+THESIS_DAMPING = 1.0 / 255.0**2
+
+
+def _from_attributes(cls: type, source: Any, nested: dict[str, type] | None = None) -> Any:
+    """An instance of dataclass ``cls`` with the same-named attributes of ``source``."""
+    if isinstance(source, cls):
+        return source
+    nested = nested or {}
+    values = {}
+    for item in fields(cls):
+        value = getattr(source, item.name)
+        if item.name in nested:
+            value = nested[item.name].coerce(value)
+        elif isinstance(value, list):
+            value = tuple(value)  # frozen settings hold no mutable lists
+        values[item.name] = value
+    return cls(**values)
+
+
+@dataclass(frozen=True)
+class RegularizationSettings:
+    """The neighbour term and step filters (config section ``optimize.regularization``)."""
+
+    weight: float = 2.0
+    kind: str = "neighbour-average"
+    distance: bool = True
+    information: bool = True
+    fluid_sigma: float = 0.0
+    elastic_sigma: float = 2.5
+    scale_with_blur: bool = True
+    spring_stiffness: float = 0.5
+    information_unit: str = "unit"
+
+    @classmethod
+    def coerce(cls, source: Any) -> RegularizationSettings:
+        """``source`` itself if it is one, else the settings read from its attributes."""
+        return _from_attributes(cls, source)
+
+
+@dataclass(frozen=True)
+class StepSettings:
+    """One iteration's objective and step (config section ``optimize``)."""
+
+    step: float = 0.5
+    adaptive_step: bool = False
+    damping: float = THESIS_DAMPING
+    objective: str = "ngf"
+    edge_eps: float = 0.1
+    intensity_weight: float = 1000.0
+    plateau_threshold: float = 0.0
+    near_zero: float = 1e-9
+    fold_guard: bool = True
+    regularization: RegularizationSettings = field(default_factory=RegularizationSettings)
+    gradient: str = "central"
+    keep_inside: bool = True
+
+    @classmethod
+    def coerce(cls, source: Any) -> StepSettings:
+        """``source`` itself if it is one, else the settings read from its attributes."""
+        return _from_attributes(cls, source, {"regularization": RegularizationSettings})
+
+
+@dataclass(frozen=True)
+class StopSettings:
+    """The stopping rule of a cycle (config section ``stop``)."""
+
+    patience: int = 10
+    max_iterations: int = 500
+    tol: float = 1e-3
+
+    @classmethod
+    def coerce(cls, source: Any) -> StopSettings:
+        """``source`` itself if it is one, else the settings read from its attributes."""
+        return _from_attributes(cls, source)
+
+
+@dataclass(frozen=True)
+class PeronaMalikSettings:
+    """Perona–Malik diffusion (config section ``preprocess.perona_malik``)."""
+
+    iterations: int = 0
+    conductance: float = 0.2
+    dt: float = 0.2
+    function: str = "exponential"
+    conductance_scale: str = "absolute"
+    apply_to: str = "both"
+
+    @classmethod
+    def coerce(cls, source: Any) -> PeronaMalikSettings:
+        """``source`` itself if it is one, else the settings read from its attributes."""
+        return _from_attributes(cls, source)
+
+
+@dataclass(frozen=True)
+class BlurSettings:
+    """The blur passes (config section ``preprocess.blur``)."""
+
+    count: int = 64
+    apply_to: str = "both"
+
+    @classmethod
+    def coerce(cls, source: Any) -> BlurSettings:
+        """``source`` itself if it is one, else the settings read from its attributes."""
+        return _from_attributes(cls, source)
+
+
+@dataclass(frozen=True)
+class PreprocessSettings:
+    """Preprocessing of the pair (config section ``preprocess``)."""
+
+    perona_malik: PeronaMalikSettings = field(default_factory=PeronaMalikSettings)
+    blur: BlurSettings = field(default_factory=BlurSettings)
+
+    @classmethod
+    def coerce(cls, source: Any) -> PreprocessSettings:
+        """``source`` itself if it is one, else the settings read from its attributes."""
+        return _from_attributes(cls, source, {"perona_malik": PeronaMalikSettings,
+                                              "blur": BlurSettings})
+
+
+@dataclass(frozen=True)
+class MultiscaleSettings:
+    """Coarse-to-fine cycles (config section ``multiscale``)."""
+
+    enabled: bool = True
+    step: int | None = 4
+    schedule: str | tuple[int, ...] = "linear"
+    downsample: bool = True
+    downsample_sigma: float = 2.0
+
+    @classmethod
+    def coerce(cls, source: Any) -> MultiscaleSettings:
+        """``source`` itself if it is one, else the settings read from its attributes."""
+        return _from_attributes(cls, source)
+
+
+@dataclass(frozen=True)
+class CoreSettings:
+    """Everything the core reads of a run's config, section by section."""
+
+    mode: str = "global"
+    step: StepSettings = field(default_factory=StepSettings)
+    stop: StopSettings = field(default_factory=StopSettings)
+    preprocess: PreprocessSettings = field(default_factory=PreprocessSettings)
+    multiscale: MultiscaleSettings = field(default_factory=MultiscaleSettings)
+
