@@ -37,8 +37,9 @@ test: $(STAMP)  ## run the whole test suite
 test-fast: $(STAMP)  ## the suite without the slow tests (under a minute)
 	$(BIN)/python -m pytest -m "not slow"
 
-lint: $(STAMP)  ## ruff over the package, tests and scripts
+lint: $(STAMP)  ## ruff over the package, tests and scripts; the core's import contract
 	$(BIN)/ruff check jacreg tests benchmarks samples docs
+	$(BIN)/lint-imports
 
 bench: $(STAMP)  ## quality and speed tables -> benchmarks/results.md
 	$(BIN)/python benchmarks/bench.py
