@@ -331,20 +331,6 @@ def shift_by_identity(vectors: np.ndarray, sign: int) -> np.ndarray:
     return vectors
 
 
-def _clip_inside(target: np.ndarray) -> np.ndarray:
-    """Clip ``(H, W, 2)`` target positions in place to the image and a margin around it.
-
-    Outside the image the sampled fields are the replicated border, whose
-    direction field can carry a node away for ever. The margin (a tenth of each
-    side, at least 2 px) lets border nodes follow content that moves out.
-    """
-    h, w = target.shape[:2]
-    margin_x, margin_y = max(2.0, 0.1 * w), max(2.0, 0.1 * h)
-    np.clip(target[..., 0], -margin_x, w - 1 + margin_x, out=target[..., 0])
-    np.clip(target[..., 1], -margin_y, h - 1 + margin_y, out=target[..., 1])
-    return target
-
-
 def resample_displacement(displacement: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """A ``(h, w, 2)`` displacement field (px of its grid) on a grid of ``shape``, in its px.
 

@@ -23,11 +23,11 @@ import numpy as np
 
 from ..errors import RunError
 from .couplings import coupling_of
-from .mesh import _clip_inside, fold_guard, shift_by_identity
+from .mesh import fold_guard, shift_by_identity
 from .nullset import Decomposition, count_crossings, decompose
 from .nullset import count_regions as region_count
 from .objectives import Evaluation, NodeFeatures, ReferenceFields, evaluate, evaluate_rows
-from .regularizers import regularizer_of, smooth_field
+from .regularizers import clip_inside, regularizer_of, smooth_field
 from .sampling import as_complex, as_vectors, row_bands
 from .settings import StepSettings, StopSettings
 
@@ -327,7 +327,7 @@ def node_velocity(
     else:
         target = np.add(velocity, positions, out=velocity)
     if config.keep_inside:
-        target = _clip_inside(target)
+        target = clip_inside(target)
     velocity = np.subtract(target, positions, out=target)
     if config.fold_guard:
         velocity = fold_guard(positions, velocity)

@@ -4,9 +4,11 @@ METHOD sections 3 and 4. The neighbour term ``r_k`` is one of the kinds of
 :data:`REGULARIZERS` (the thesis's weighted 8-neighbour average, springs, or
 none, for the Gaussian sigmas alone); after it come the step filters: Gaussian
 smoothing of the velocity (fluid) and of the displacement (elastic), keeping
-nodes near the image, and the fold guard (:func:`jacreg.core.mesh.fold_guard`).
-In the local modes neighbours across the nullset are decoupled. Vectors are
-complex numbers ``x + iy`` here (see :func:`jacreg.core.sampling.as_complex`).
+nodes near the image (:func:`clip_inside`), and the fold guard
+(:func:`jacreg.core.mesh.fold_guard`); :func:`jacreg.core.optimizer.node_velocity`
+applies them in that order. In the local modes neighbours across the nullset
+are decoupled. Vectors are complex numbers ``x + iy`` here (see
+:func:`jacreg.core.sampling.as_complex`).
 """
 
 from __future__ import annotations
@@ -344,3 +346,17 @@ def smooth_field(vectors: np.ndarray, sigma: float,
     return as_vectors(out)
 
 
+
+
+def clip_inside(target: np.ndarray) -> np.ndarray:
+    """Clip ``(H, W, 2)`` target positions in place to the image and a margin around it.
+
+    Outside the image the sampled fields are the replicated border, whose
+    direction field can carry a node away for ever. The margin (a tenth of each
+    side, at least 2 px) lets border nodes follow content that moves out.
+    """
+    h, w = target.shape[:2]
+    margin_x, margin_y = max(2.0, 0.1 * w), max(2.0, 0.1 * h)
+    np.clip(target[..., 0], -margin_x, w - 1 + margin_x, out=target[..., 0])
+    np.clip(target[..., 1], -margin_y, h - 1 + margin_y, out=target[..., 1])
+    return target
