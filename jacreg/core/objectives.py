@@ -1,0 +1,426 @@
+"""The per-node objectives and their evaluation at the nodes (METHOD sections 2 and 9).
+
+For node ``k`` at position ``p`` the thesis's cost is ``|d_k(p)|`` with the
+determinant of the gradient pair
+
+    d_k(p) = R_x(p) * gM_k,y - R_y(p) * gM_k,x
+
+where ``∇R(p)`` is bilinearly interpolated and ``gM_k = ∇M(x_k)`` is read once
+per cycle at the node's original pixel. The same machinery evaluates the two
+alternatives of METHOD section 9: the determinant of edge-normalised gradients
+and a normalised-gradient-field cost (``1 - cos^2``, see :func:`ngf_factors`).
+Each objective is a class behind the small interface of :class:`Objective`,
+chosen by its config name from :data:`OBJECTIVES`; adding one is a class and a
+registry entry.
+
+The derivatives of the reference's gradient field are central differences of
+it, whatever the image gradient (:func:`jacreg.core.sampling.image_gradient`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from functools import cached_property
+
+import numpy as np
+
+from .sampling import as_vectors, edge_normalize, image_gradient, row_bands, sample
+from .settings import StepSettings
+
+
+def determinant_map(
+    ref_grad: tuple[np.ndarray, np.ndarray], mat_grad: tuple[np.ndarray, np.ndarray]
+) -> np.ndarray:
+    """Determinant of the gradient pair ``d(x) = R_x M_y - R_y M_x`` on the pixel grid."""
+    return ref_grad[0] * mat_grad[1] - ref_grad[1] * mat_grad[0]
+
+
+@dataclass(frozen=True)
+class ReferenceFields:
+    """Reference-side fields of one cycle, in two four-channel stacks for ``cv2.remap``.
+
+    OpenCV interpolates four interleaved float32 channels in one vectorised pass
+    (faster than one channel, and far faster than nine), so the eight fields
+    the objectives need are grouped by four:
+
+    - ``values``: ``(G_x, G_y, R, s)``: the objective's reference gradient ``G``
+      (raw or edge-normalised), the intensity, and the scale ``s`` with
+      ``grad R = s G`` (1 for the raw gradient, ``sqrt(|grad R|^2 + eps^2)`` for
+      the edge-normalised one), so the raw gradient needs no channels of its own;
+    - ``derivatives``: ``(dG_x/dx, dG_x/dy, dG_y/dx, dG_y/dy)``, i.e. the gradients
+      of ``G_x`` and ``G_y`` as complex numbers ``grad G_x``, ``grad G_y``.
+    """
+
+    values: np.ndarray  # (H, W, 4) float32
+    derivatives: np.ndarray  # (H, W, 4) float32
+
+
+@dataclass(frozen=True)
+class NodeFeatures:
+    """Matching-side data of every node, read at its original pixel."""
+
+    m_x: np.ndarray  # objective's matching gradient, x component (H, W) float32
+    m_y: np.ndarray
+    value: np.ndarray  # preprocessed matching intensity M(x_k)
+    grad_norm: np.ndarray  # |∇M(x_k)| of the raw gradient (information weight)
+    information_scale: float = 1.0  # factor on |gM| / |d| (downsampled levels: jacreg.core.pyramid)
+
+    @cached_property
+    def m_conj(self) -> np.ndarray:
+        """``m_x - i m_y`` as complex64: ``G conj(m) = (G . m) - i d`` in one multiplication."""
+        m_conj = np.empty(self.m_x.shape, dtype=np.complex64)
+        m_conj.real, m_conj.imag = self.m_x, -self.m_y
+        return m_conj
+
+
+@dataclass
+class Evaluation:
+    """The objective at the nodes' current positions."""
+
+    det: np.ndarray | None  # signed determinant d_k(p_k) (None for a direction-only call)
+    cost: np.ndarray | None  # per-node cost (|d| for the determinant objectives)
+    direction: np.ndarray  # (H, W, 2) unit descent direction, 0 where undefined
+    free: np.ndarray | None  # bool (H, W): nodes exempt from own motion (plateaus), or None
+
+
+def objective_of(settings: StepSettings) -> Objective:
+    """The :class:`Objective` that ``settings.objective`` names (see :data:`OBJECTIVES`)."""
+    try:
+        return OBJECTIVES[settings.objective]
+    except KeyError:
+        raise ValueError(f"unknown objective {settings.objective!r}; one of "
+                         f"{', '.join(OBJECTIVES)}") from None
+
+
+def objective_gradient(
+    image: np.ndarray, config: StepSettings
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(I_x, I_y, G_x, G_y)``: the raw gradient and the one the objective uses.
+
+    ``G`` is the raw gradient for the thesis's determinant, the edge-normalised
+    one for the normalised determinant and the NGF cost (:meth:`Objective.gradient`).
+    """
+    raw_x, raw_y = image_gradient(image, config.gradient)
+    return (raw_x, raw_y, *objective_of(config).gradient(raw_x, raw_y, config))
+
+
+def reference_fields(reference: np.ndarray, config: StepSettings) -> ReferenceFields:
+    """Precompute the reference fields the objective samples at sub-pixel positions.
+
+    The float32 stacks are filled one channel at a time, so no float64 copy of
+    a whole stack is ever held.
+    """
+    ref_x, ref_y, g_x, g_y = objective_gradient(reference, config)
+    values = np.empty((*reference.shape, 4), dtype=np.float32)
+    values[..., 0], values[..., 1], values[..., 2] = g_x, g_y, reference
+    values[..., 3] = objective_of(config).gradient_scale(ref_x, ref_y, config)
+    derivatives = np.empty_like(values)
+    derivatives[..., 1], derivatives[..., 0] = np.gradient(g_x)  # d/dy, d/dx
+    derivatives[..., 3], derivatives[..., 2] = np.gradient(g_y)
+    return ReferenceFields(values, derivatives)
+
+
+#: ``w_info = |gM| / |d|`` in 8-bit units relative to the [0, 1] scale: ``|gM|`` grows
+#: by 255 and the determinant by ``255^2``, so the weight shrinks by 255.
+EIGHT_BIT_INFORMATION = 1.0 / 255.0
+
+
+def node_features(matching: np.ndarray, config: StepSettings,
+                  information_scale: float = 1.0) -> NodeFeatures:
+    """Read every node's matching gradient (and intensity) at its original pixel.
+
+    ``information_scale`` is the level's factor on ``w_info`` (:mod:`jacreg.core.pyramid`);
+    with ``regularization.information_unit: 8-bit`` (the thesis preset) it is
+    multiplied by :data:`EIGHT_BIT_INFORMATION`, so ``w_info`` is the thesis's.
+    """
+    if config.regularization.information_unit == "8-bit":
+        information_scale = information_scale * EIGHT_BIT_INFORMATION
+    mat_x, mat_y, m_x, m_y = objective_gradient(matching, config)
+    return NodeFeatures(
+        m_x=m_x.astype(np.float32),
+        m_y=m_y.astype(np.float32),
+        value=np.asarray(matching, dtype=np.float32),
+        grad_norm=np.hypot(mat_x, mat_y).astype(np.float32),
+        information_scale=information_scale,
+    )
+
+
+def evaluate(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    positions: np.ndarray,
+    config: StepSettings,
+    *,
+    direction_only: bool = False,
+) -> Evaluation:
+    """Cost, signed determinant and unit descent direction of every node at ``positions``.
+
+    The descent direction is ``-∇_p c / |∇_p c|`` (zero where the gradient is ~0),
+    so that the RK4 step length ``h`` is a length in pixels (METHOD section 3).
+    ``direction_only`` skips the cost and determinant where the caller needs
+    only the direction. Nodes are evaluated in bands of rows (:func:`row_bands`);
+    see :func:`evaluate_rows` for the arithmetic.
+    """
+    shape = positions.shape[:2]
+    positions = np.ascontiguousarray(positions, dtype=np.float32)
+    direction = np.empty((*shape, 2), dtype=np.float32)
+    det = cost = free = None
+    for rows in row_bands(shape):
+        part = evaluate_rows(fields, nodes, rows, positions[rows], config,
+                             direction_only=direction_only)
+        direction[rows] = as_vectors(part.direction)
+        if part.det is not None:
+            det = np.empty(shape, np.float32) if det is None else det
+            det[rows] = part.det
+        if part.cost is not None:
+            cost = np.empty(shape, np.float32) if cost is None else cost
+            cost[rows] = part.cost
+        if part.free is not None:
+            free = np.zeros(shape, bool) if free is None else free
+            free[rows] = part.free
+    return Evaluation(det=det, cost=cost, direction=direction, free=free)
+
+
+#: Relative rounding error of the float32 determinant G_y m_x - G_x m_y (a few ulps of |G||m|).
+DET_NOISE = np.float32(4.0 * np.finfo(np.float32).eps)
+
+
+def _rounded_to_zero(det: np.ndarray, product: np.ndarray) -> np.ndarray:
+    """``det`` with the values below their own rounding error set to exactly 0, in place.
+
+    For parallel gradients (identical images at the identity) the float32
+    determinant is rounding noise of the size of ``eps |G||m|``, of random sign.
+    Its sign would turn the unit descent direction on full, and the damping
+    ``|d| / d_ref`` is too weak to stop that noise from growing across the
+    nullset's kink, so a node on its optimum would start to drift.
+    """
+    noise = np.abs(product)
+    noise *= DET_NOISE
+    np.copyto(det, np.float32(0.0), where=np.abs(det) <= noise)
+    return det
+
+
+#: delta of the NGF cost, on the squared length scale of edge-normalised gradients (< 1):
+#: nodes where both gradients are much weaker than sqrt(delta) neither pull nor cost much.
+#: 0.2 measured best of 0.001-1 on the 32/64 px samples (mean EPE ratio).
+NGF_DELTA = np.float32(0.2)
+
+
+def ngf_factors(gradient: np.ndarray, m_x: np.ndarray, m_y: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NGF cost ``c`` and the factors ``a, b`` of its gradient ``a grad G_x + b grad G_y``.
+
+    With ``u = G - m`` and ``w = G + m`` (edge-normalised gradients ``G`` of the
+    reference at ``p`` (complex) and ``m`` of the node)
+
+        c = |u|^2 |w|^2 / (|G|^2 + |m|^2 + delta)^2
+
+    which is ``1 - cos^2`` of the angle for strong gradients of equal length,
+    0 for ``G = ±m`` (so sign-invariant), and high (``|m|^4 / (|m|^2 + delta)^2``)
+    for an edge of either image on a plateau of the other. Unlike ``1 - (G . m)^2``
+    its minimum over ``p`` is at ``G = ±m`` exactly: the gradient carries a factor
+    ``|u|`` or ``|w|``, so a node whose reference gradient equals its own (identical
+    images) does not move, where ``1 - (G . m)^2`` pulls it toward stronger edges.
+    """
+    u_x, u_y = gradient.real - m_x, gradient.imag - m_y
+    w_x, w_y = gradient.real + m_x, gradient.imag + m_y
+    uu = u_x * u_x + u_y * u_y
+    ww = w_x * w_x + w_y * w_y
+    inverse = np.float32(2.0) / (uu + ww + np.float32(2.0) * NGF_DELTA)  # 1 / n
+    cost = uu * ww * inverse * inverse
+    # grad c = (|w|^2 grad |u|^2 + |u|^2 grad |w|^2) / n^2 - 2 c grad n / n,
+    # grad |u|^2 = 2 (u_x grad G_x + u_y grad G_y), grad n = 2 (G_x grad G_x + G_y grad G_y)
+    square = np.float32(2.0) * inverse * inverse
+    pull = np.float32(4.0) * cost * inverse
+    factor_a = square * (ww * u_x + uu * w_x) - pull * gradient.real
+    factor_b = square * (ww * u_y + uu * w_y) - pull * gradient.imag
+    return cost, factor_a, factor_b
+
+
+def evaluate_rows(
+    fields: ReferenceFields,
+    nodes: NodeFeatures,
+    rows: slice,
+    positions: np.ndarray,
+    config: StepSettings,
+    *,
+    direction_only: bool = False,
+) -> Evaluation:
+    """:func:`evaluate` for the nodes of ``rows`` only, at their ``positions`` (a band).
+
+    The direction is returned as complex ``x + iy`` (``(h, W)`` complex64).
+    Every pass over the nodes costs memory bandwidth, which is what bounds this
+    function, so 2-vectors are handled as complex numbers: numpy then runs each
+    vector operation as one pass over contiguous arrays rather than many short
+    loops over a trailing axis of length 2.
+    """
+    values = sample(fields.values, positions)  # (h, W, 4): G_x, G_y, R, s
+    # (h, W, 2) complex: grad G_x, grad G_y
+    derivs = sample(fields.derivatives, positions).view(np.complex64)
+    gradient = values.view(np.complex64)[..., 0]  # G = G_x + i G_y
+    m_x, m_y = nodes.m_x[rows], nodes.m_y[rows]
+    # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det
+    product = gradient * nodes.m_conj[rows]
+    objective = objective_of(config)
+    det = None
+    if objective.signed or not direction_only:
+        det = _rounded_to_zero(np.negative(product.imag), product)
+    # the cost gradient is a grad G_x + b grad G_y (+ the intensity term): per-node real
+    # factors a, b, so that each complex vector is touched once
+    cost, factor_a, factor_b = objective.cost_factors(gradient, m_x, m_y, det, direction_only)
+    grad = derivs[..., 0] * factor_a
+    grad += derivs[..., 1] * factor_b
+    free = None
+    scale = values[..., 3]
+    if config.intensity_weight > 0:  # + w (R - M)^2, gradient 2 w (R - M) s G
+        weight = np.float32(config.intensity_weight)
+        residual = np.subtract(values[..., 2], nodes.value[rows])
+        if not direction_only:
+            cost += weight * residual * residual
+        residual *= 2 * weight
+        residual *= scale
+        grad += gradient * residual
+    if config.plateau_threshold > 0:
+        raw_norm = np.abs(gradient)
+        raw_norm *= scale
+        free = ((raw_norm < config.plateau_threshold)
+                | (nodes.grad_norm[rows] < config.plateau_threshold))
+    # unit direction -grad / |grad|, zero where |grad| is ~0
+    norm = np.abs(grad)
+    tiny = np.float32(1e-12)
+    inverse = np.divide(np.float32(-1.0), norm, out=np.zeros_like(norm), where=norm > tiny)
+    if free is not None:
+        inverse[free] = 0.0
+    direction = np.multiply(grad, inverse, out=grad)
+    return Evaluation(det=det, cost=cost, direction=direction, free=free)
+
+
+# ---------------------------------------------------------------------------
+# the objectives
+
+
+class Objective:
+    """A per-node cost ``c_k(p)``: what the evaluation, the cycle and the pyramid ask of it.
+
+    An objective sees the reference gradient ``G`` at the node's position (complex,
+    ``G_x + i G_y``) and the node's own matching gradient ``m``; it chooses which
+    gradient ``G`` is (:meth:`gradient`) and returns its cost with the factors
+    ``a, b`` of the cost's gradient ``a grad G_x + b grad G_y`` (:meth:`cost_factors`).
+    The intensity term ``w (R(p) - M_k)^2`` is added by the evaluation, whatever
+    the objective.
+
+    Attributes
+    ----------
+    signed : bool
+        The cost is ``|d|`` of the signed determinant ``d`` (which the cost's
+        gradient needs even when only the direction is asked for).
+    unit_power : int
+        The cost is in (intensity per pixel) ** ``unit_power``: 2 for the raw
+        determinant, 0 for the edge-normalised objectives (no unit). A level
+        downsampled by ``f`` converts the cost's thresholds and weights by
+        ``f ** unit_power`` (:meth:`at_level`).
+    """
+
+    signed = False
+    unit_power = 0
+
+    def gradient(self, raw_x: np.ndarray, raw_y: np.ndarray, config: StepSettings
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """The gradient ``G`` the cost uses, from the raw image gradient (edge-normalised)."""
+        return edge_normalize(raw_x, raw_y, config.edge_eps)
+
+    def gradient_scale(self, raw_x: np.ndarray, raw_y: np.ndarray, config: StepSettings
+                       ) -> np.ndarray | float:
+        """The scale ``s`` with ``grad R = s G`` (for the intensity term and the plateaus)."""
+        return np.sqrt(raw_x * raw_x + raw_y * raw_y + config.edge_eps ** 2)
+
+    def cost_factors(self, gradient: np.ndarray, m_x: np.ndarray, m_y: np.ndarray,
+                     det: np.ndarray | None, direction_only: bool
+                     ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """Per-node cost (None when ``direction_only``) and the factors ``a, b`` of its gradient.
+
+        ``gradient`` is ``G`` at the nodes' positions (complex), ``m_x, m_y`` the
+        nodes' own gradients, ``det`` the signed determinant (None only when
+        ``direction_only`` and the objective is not :attr:`signed`).
+        """
+        raise NotImplementedError
+
+    def at_level(self, config: StepSettings, factor: int) -> StepSettings:
+        """The step settings converted to the pixels of a level downsampled by ``factor``.
+
+        Lengths shrink by ``f`` (step, smoothing sigmas); gradients, measured per
+        pixel, grow by ``f`` (edge eps, plateau threshold). The cost's damping,
+        near-zero threshold and the weight of the intensity term beside it grow
+        by ``f ** unit_power``. (The conversions use the nominal ``f``; when a
+        side does not divide by ``f`` the grid's true ratio differs by less than
+        ``f / side``.)
+        """
+        if factor == 1:
+            return config
+        config = StepSettings.coerce(config)
+        reg = config.regularization
+        changes = {
+            "step": config.step / factor,
+            "edge_eps": config.edge_eps * factor,
+            "plateau_threshold": config.plateau_threshold * factor,
+            "regularization": replace(reg, fluid_sigma=reg.fluid_sigma / factor,
+                                      elastic_sigma=reg.elastic_sigma / factor),
+        }
+        if self.unit_power:
+            unit = factor ** self.unit_power
+            changes.update(damping=config.damping * unit, near_zero=config.near_zero * unit,
+                           intensity_weight=config.intensity_weight * unit)
+        return replace(config, **changes)
+
+    def information_scale(self, factor: int) -> float:
+        """Factor that keeps the information weight ``|gM| / |d|`` in step with the distance weight.
+
+        Both must scale as ``1 / length`` (``f`` at a level of factor ``f``).
+        ``|gM|`` grows by ``f`` and the cost by ``f ** unit_power``.
+        """
+        return float(factor ** self.unit_power)
+
+
+class NormalizedDeterminant(Objective):
+    """``|d|`` of the edge-normalised gradients: the determinant without intensity units."""
+
+    signed = True
+
+    def cost_factors(self, gradient, m_x, m_y, det, direction_only):
+        # grad |d| = sign(d) (m_y grad G_x - m_x grad G_y)
+        sign = np.sign(det)
+        cost = None if direction_only else np.abs(det)
+        factor_a, factor_b = sign * m_y, sign * m_x
+        np.negative(factor_b, out=factor_b)
+        return cost, factor_a, factor_b
+
+
+class Determinant(NormalizedDeterminant):
+    """The thesis's ``|d|`` of the raw gradients (units: intensity^2 per px^2)."""
+
+    unit_power = 2
+
+    def gradient(self, raw_x, raw_y, config):
+        return raw_x, raw_y
+
+    def gradient_scale(self, raw_x, raw_y, config):
+        return 1.0
+
+
+class NormalizedGradientField(Objective):
+    """The NGF cost ``1 - cos^2`` with a sign-invariant minimum (see :func:`ngf_factors`)."""
+
+    def cost_factors(self, gradient, m_x, m_y, det, direction_only):
+        cost, factor_a, factor_b = ngf_factors(gradient, m_x, m_y)
+        return (None if direction_only else cost), factor_a, factor_b
+
+
+#: The objectives by their config name (``optimize.objective``).
+OBJECTIVES: dict[str, Objective] = {
+    "determinant": Determinant(),
+    "normalized-determinant": NormalizedDeterminant(),
+    "ngf": NormalizedGradientField(),
+}
+
+#: Objectives that are a (signed) determinant; their nullset decomposes the image.
+DETERMINANT_OBJECTIVES = tuple(name for name, item in OBJECTIVES.items() if item.signed)
