@@ -64,7 +64,7 @@ class StepSettings:
     damping: float = THESIS_DAMPING
     objective: str = "ngf"
     edge_eps: float = 0.1
-    intensity_weight: float = 1000.0
+    intensity_weight: float = 30000.0
     plateau_threshold: float = 0.0
     near_zero: float = 1e-9
     fold_guard: bool = True
