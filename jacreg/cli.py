@@ -1,4 +1,4 @@
-"""Command line: ``jacreg run``, ``jacreg validate``, ``jacreg sweep``.
+"""Command line: ``jacreg run``, ``validate``, ``sweep``, ``export``, ``apply``.
 
 The commands only parse options and call library functions; every error a
 user can cause comes out as one line on stderr with exit status 2. ``run`` and
@@ -131,18 +131,24 @@ def main(ctx: click.Context) -> None:
 
 
 @main.command()
-@config_argument
+@click.argument("config", required=False, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--reference", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Reference image, for a run without CONFIG (with --matching).")
+@click.option("--matching", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Matching image, for a run without CONFIG (default output out/<its name>).")
 @output_option
 @set_option
 @force_option
 @quiet_option
 @reported("no output folder was completed")
-def run(config: Path, output: Path | None, overrides: tuple[str, ...], force: bool,
-        quiet: bool) -> None:
-    """Register the image pair of CONFIG and write the output folder."""
+def run(config: Path | None, reference: Path | None, matching: Path | None,
+        output: Path | None, overrides: tuple[str, ...], force: bool, quiet: bool) -> None:
+    """Register the image pair of CONFIG (or --reference and --matching); write the folder."""
     from .run import run_experiment
 
     started = time.perf_counter()
+    if reference is not None or matching is not None or config is None:
+        config, output = _pair_config(config, reference, matching, output, overrides)
     folder, result = run_experiment(config, output, overrides=list(overrides), force=force,
                                     progress=not quiet)
     metrics = result.metrics
@@ -207,6 +213,65 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
     if result.failed:  # said even with -q: a sweep is not done while a point has failed
         _fail(f"{len(result.failed)} of {len(result.rows)} grid points failed; "
               f"see {result.folder / 'summary.csv'}", 1)
+
+
+
+def _pair_config(config: Path | None, reference: Path | None, matching: Path | None,
+                 output: Path | None, overrides: tuple[str, ...]):
+    """The config of ``jacreg run --reference A --matching B``, and its output folder.
+
+    The same run as a config file holding just those two keys (relative paths are
+    relative to the current folder); the default folder is ``out/<matching stem>``.
+    """
+    if config is not None:
+        raise UsageError("give either CONFIG or --reference and --matching, not both")
+    if reference is None or matching is None:
+        raise UsageError("give a CONFIG file, or both --reference and --matching")
+    resolved = resolve({"reference": str(reference), "matching": str(matching)},
+                       list(overrides), base_dir=Path.cwd())
+    if output is None:
+        output = Path(resolved.output.folder or Path("out") / matching.stem)
+    return resolved, output
+
+
+run_folder_argument = click.argument(
+    "run_folder", type=click.Path(file_okay=False, path_type=Path)
+)
+
+
+@main.command()
+@run_folder_argument
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--force", is_flag=True, help="Replace an existing FILE.")
+@reported("FILE was not written")
+def export(run_folder: Path, file: Path, force: bool) -> None:
+    """Write RUN_FOLDER's field to FILE: .nii.gz/.nii/.mha/.nrrd (ITK), .flo or .npy."""
+    from .export import export_field
+
+    export_field(run_folder, file, force=force)
+
+
+@main.command()
+@run_folder_argument
+@click.argument("images", nargs=-1, type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="Folder of the results (default: RUN_FOLDER/applied).")
+@click.option("--labels", is_flag=True,
+              help="Label images: nearest neighbour, only the images' own values.")
+@click.option("--points", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="CSV with x,y columns (reference px): writes points_mapped.csv.")
+@click.option("--force", is_flag=True, help="Replace existing result files of the same names.")
+@reported("files already written are complete; the others were not written")
+def apply(run_folder: Path, images: tuple[Path, ...], output: Path | None, labels: bool,
+          points: Path | None, force: bool) -> None:
+    """Carry IMAGEs of the matching frame (and --points) through RUN_FOLDER's result."""
+    from .apply import apply_run
+
+    if not images and points is None:
+        raise UsageError("give at least one IMAGE or --points")
+    for path in apply_run(run_folder, list(images), output, labels=labels, points=points,
+                          force=force):
+        click.echo(str(path))
 
 
 if __name__ == "__main__":  # pragma: no cover
