@@ -136,6 +136,25 @@ DESCRIPTIONS = {
     "matching translated by (1.5, -1.0) px at 32 px, scaled with size/32.",
 }
 
+#: Pairs with a large rotation and scale (pre-alignment): name -> (degrees clockwise, scale).
+SIMILARITY_PAIRS = {
+    "phantom_rot30_scale095": (30.0, 0.95),
+    "phantom_rot45_scale110": (45.0, 1.10),
+    "photo_rot25_scale090": (25.0, 0.90),
+    "photo_rot40_scale105": (40.0, 1.05),
+}
+
+SIMILARITY_ELASTIC_PX = 0.5
+"""Maximum of the elastic part of the similarity pairs, in px at ``REFERENCE_SIZE``."""
+
+for _name, (_angle, _scale) in SIMILARITY_PAIRS.items():
+    DESCRIPTIONS[_name] = (
+        f"{'Shepp-Logan phantom' if _name.startswith('phantom') else 'Textured photograph'}; "
+        f"matching rotated {_angle:g} deg clockwise (as displayed) and scaled by {_scale:g} "
+        "about the image centre, after a small elastic part (the elastic bumps, max 0.5 px "
+        "at 32 px, scaled with size/32)."
+    )
+
 PAIRS = tuple(DESCRIPTIONS)
 """Names of all generated pairs."""
 
@@ -482,6 +501,46 @@ def elastic(size: int) -> tuple[Transform, Transform]:
     return forward, inverse
 
 
+def similarity_elastic(angle_deg: float, scale: float, size: int) -> tuple[Transform, Transform]:
+    """``T(x) = S(x + e(x))``: a small elastic part ``e``, then a similarity ``S``.
+
+    ``S`` rotates by ``angle_deg`` clockwise as displayed and scales by ``scale`` about
+    the image centre ``((size - 1) / 2, (size - 1) / 2)``; ``e`` is the field of
+    :func:`elastic` scaled to ``SIMILARITY_ELASTIC_PX`` (at ``REFERENCE_SIZE``).
+
+    Returns
+    -------
+    forward, inverse : callable
+        ``T`` and ``T^-1``; ``T^-1 = E^-1 S^-1`` with ``E^-1`` by the fixed-point iteration.
+    """
+    c = (size - 1) / 2.0
+    cos, sin = np.cos(np.deg2rad(angle_deg)), np.sin(np.deg2rad(angle_deg))
+    gx, gy = pixel_grid(size)
+    rx, ry = elastic_raw(gx, gy, size)
+    gain = scale_px(SIMILARITY_ELASTIC_PX, size) / np.hypot(rx, ry).max()
+
+    def displacement(x, y):
+        dx, dy = elastic_raw(x, y, size)
+        return gain * dx, gain * dy
+
+    def forward(x, y):
+        dx, dy = displacement(x, y)
+        ex, ey = x + dx - c, y + dy - c
+        return c + scale * (cos * ex - sin * ey), c + scale * (sin * ex + cos * ey)
+
+    def inverse(x, y):
+        sx, sy = x - c, y - c
+        bx = c + (cos * sx + sin * sy) / scale  # S^-1
+        by = c + (-sin * sx + cos * sy) / scale
+        ix, iy = bx, by
+        for _ in range(ELASTIC_ITERATIONS):
+            dx, dy = displacement(ix, iy)
+            ix, iy = bx - dx, by - dy
+        return ix, iy
+
+    return forward, inverse
+
+
 def field_from_transform(forward: Transform, size: int) -> np.ndarray:
     """Ground-truth field ``u(x) = T(x) - x`` at the pixel centres.
 
@@ -509,6 +568,9 @@ def jacobian_determinant(field: np.ndarray) -> np.ndarray:
 
 def pair_definition(name: str, size: int) -> tuple[Image, tuple[Transform, Transform]]:
     """Return the analytic image and the transform ``(T, T^-1)`` of a pair."""
+    if name in SIMILARITY_PAIRS:
+        image = phantom if name.startswith("phantom") else photo
+        return image, similarity_elastic(*SIMILARITY_PAIRS[name], size)
     if name.startswith("phantom_rot"):
         return phantom, rotation(float(name[len("phantom_rot") :]), size)
     if name == "translation":
