@@ -130,7 +130,7 @@ def main(ctx: click.Context) -> None:
     ctx.with_resource(_warnings_as_lines())
 
 
-@main.command()
+@main.command(short_help="Register CONFIG's pair, or --reference/--matching.")
 @click.argument("config", required=False, type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--reference", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Reference image, for a run without CONFIG (with --matching).")
@@ -239,7 +239,7 @@ run_folder_argument = click.argument(
 )
 
 
-@main.command()
+@main.command(short_help="Write a run's field for ITK/ANTs/Slicer, .flo or .npy.")
 @run_folder_argument
 @click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--force", is_flag=True, help="Replace an existing FILE.")
@@ -251,7 +251,7 @@ def export(run_folder: Path, file: Path, force: bool) -> None:
     export_field(run_folder, file, force=force)
 
 
-@main.command()
+@main.command(short_help="Carry other images and points through a run.")
 @run_folder_argument
 @click.argument("images", nargs=-1, type=click.Path(dir_okay=False, path_type=Path))
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None,

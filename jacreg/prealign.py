@@ -1,0 +1,364 @@
+"""Pre-alignment: a global transform estimated before the elastic stage (numerics only).
+
+Arrays in, a ``(2, 3)`` float64 matrix ``A`` out, acting on homogeneous reference pixel
+coordinates ``(x, y, 1)`` (x = column, y = row, pixel centres at integers) and giving
+the matching pixel: ``M(A x) ~ R(x)``. That is the convention of the run's field,
+``R(x) = M(x + u(x))``, for the affine map ``u(x) = A x - x``.
+
+Kinds
+-----
+``none``
+    The identity.
+``translation``
+    ``A = [I | t]``.
+``rigid``
+    Rotation and translation (a Euclidean motion, ``cv2.MOTION_EUCLIDEAN``): no scale.
+``similarity``
+    Rotation, one scale and translation (``rigid`` cannot follow a zoom).
+``affine``
+    All six parameters.
+
+Estimators (``method``)
+-----------------------
+``ecc``
+    OpenCV's ECC (``cv2.findTransformECC``) coarse to fine from the identity; it
+    maximises the correlation coefficient locally, so it finds large rotations only
+    from a good start.
+``phase``
+    Phase correlation (``cv2.phaseCorrelate``) for the translation and, for rotation
+    and scale, on the log-polar resampled magnitude spectra (Reddy and Chatterji 1996):
+    global, no start needed, but easily misled when the image's own spectrum is nearly
+    rotation-symmetric or dominated by its border (the phantom pairs: off by 10-40 px).
+``phase+ecc``
+    ECC from the identity and from the phase estimate, coarse to fine; the start whose
+    ECC result correlates best at the coarsest level is refined.
+``multistart`` (default)
+    ``phase+ecc`` plus ECC from rotations by every ``START_STEP`` (30) degrees at the
+    coarsest level (32 px, a few ms each). On the bundled pairs with 25-45 degrees and
+    scale 0.9-1.1 it is the only estimator that recovers every pair (end-point error
+    within 0.15 px of the exact similarity's); ECC alone misses the photo pairs at 40
+    degrees, phase correlation the phantom pairs (the README's pre-alignment section
+    has the table and the command that measures it).
+
+All work on ``on="gradient"`` (default; the gradient magnitude of the smoothed images,
+which an intensity inversion or another modality's contrast leaves comparable: on an
+inverted matching image the intensity variant fails, the gradient one does not) or
+``on="intensity"``.
+
+References
+----------
+Evangelidis and Psarakis, "Parametric image alignment using enhanced correlation
+coefficient maximization", IEEE PAMI 30(10), 2008. Reddy and Chatterji, "An FFT-based
+technique for translation, rotation, and scale-invariant image registration", IEEE TIP
+5(8), 1996.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+KINDS = ("none", "translation", "rigid", "similarity", "affine")
+METHODS = ("multistart", "phase+ecc", "ecc", "phase")
+FEATURES = ("gradient", "intensity")
+_ECC_MOTION = {
+    "translation": cv2.MOTION_TRANSLATION,
+    "rigid": cv2.MOTION_EUCLIDEAN,
+    "similarity": cv2.MOTION_AFFINE,  # projected back onto similarities after each level
+    "affine": cv2.MOTION_AFFINE,
+}
+#: Coarsest pyramid level side (px): the estimate starts where the images are this small.
+COARSEST_SIDE = 32
+#: Longest side (px) of the pyramid level that phase correlation runs on.
+PHASE_SIDE = 256
+#: Rotation step (degrees) of the starts of ``method="multistart"``.
+START_STEP = 30
+#: Angle samples of the log-polar spectra (over 360 degrees).
+POLAR_ANGLES = 360
+
+
+def identity() -> np.ndarray:
+    """The ``(2, 3)`` identity matrix."""
+    return np.eye(2, 3)
+
+
+def estimate(reference: np.ndarray, matching: np.ndarray, kind: str = "similarity", *,
+             method: str = "multistart", on: str = "gradient", iterations: int = 100,
+             finest_side: int = 512) -> np.ndarray:
+    """Estimate the global transform from reference pixels to matching pixels.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W)
+        Gray images of one size, any real dtype (scaled to [0, 1] by their range).
+    kind : {'none', 'translation', 'rigid', 'similarity', 'affine'}
+        The transform's family.
+    method : {'multistart', 'phase+ecc', 'ecc', 'phase'}
+        Estimator, see the module docstring.
+    on : {'gradient', 'intensity'}
+        What the estimators compare.
+    iterations : int
+        ECC iterations per pyramid level (it also stops when the parameters change by
+        less than 1e-6).
+    finest_side : int
+        ECC refines down to the pyramid level whose longer side is at most this (the
+        translation is scaled up from there); large images cost no more than this.
+
+    Returns
+    -------
+    ndarray, shape (2, 3), float64
+        ``A`` with ``matching(A (x, y, 1)) ~ reference(x, y)``.
+    """
+    _check(reference, matching, kind, method, on)
+    if kind == "none":
+        return identity()
+    levels = pyramid(_features(reference, on), _features(matching, on))
+    starts = [identity()]
+    if method in ("phase", "phase+ecc", "multistart"):
+        # the finest level up to PHASE_SIDE: the log-polar angle and scale gain from size
+        level = next(i for i, (ref, _) in enumerate(levels)
+                     if max(ref.shape) <= PHASE_SIDE or i == len(levels) - 1)
+        starts.append(_from_level(phase_estimate(*levels[level], kind), level))
+        if method == "phase":
+            return project(starts[-1], kind, reference.shape)
+    if method == "multistart" and kind != "translation":
+        shape = reference.shape
+        starts += [similarity_matrix(angle, 1.0, (0, 0), shape)
+                   for angle in np.arange(1, 360 // START_STEP) * START_STEP]
+    coarsest = len(levels) - 1
+    ref, mat = levels[coarsest]
+    solved = [_ecc(ref, mat, _to_level(start, coarsest), kind, iterations) for start in starts]
+    matrix = _from_level(max(solved, key=lambda m: _score(ref, mat, m)), coarsest)
+    for level in range(coarsest - 1, -1, -1):
+        ref, mat = levels[level]
+        if max(ref.shape) > finest_side:
+            break  # the finer levels would cost time for sub-pixel changes
+        matrix = _from_level(_ecc(ref, mat, _to_level(matrix, level), kind, iterations), level)
+    return project(matrix, kind, reference.shape)
+
+
+def _check(reference, matching, kind, method, on) -> None:
+    if kind not in KINDS:
+        raise ValueError(f"kind={kind!r} is not one of {', '.join(KINDS)}")
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} is not one of {', '.join(METHODS)}")
+    if on not in FEATURES:
+        raise ValueError(f"on={on!r} is not one of {', '.join(FEATURES)}")
+    if reference.ndim != 2 or reference.shape != matching.shape:
+        raise ValueError(f"need two gray images of one size, got {reference.shape} and "
+                         f"{matching.shape}")
+
+
+def _features(image: np.ndarray, on: str) -> np.ndarray:
+    """float32 on [0, 1]: the image, or its gradient magnitude after a 1 px Gaussian."""
+    data = image.astype(np.float32)
+    low, high = float(data.min()), float(data.max())
+    data = (data - low) / (high - low) if high > low else np.zeros_like(data)
+    if on == "intensity":
+        return data
+    smooth = cv2.GaussianBlur(data, (0, 0), 1.0)
+    magnitude = cv2.magnitude(cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3),
+                              cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3))
+    top = float(magnitude.max())
+    return magnitude / top if top > 0 else magnitude
+
+
+def pyramid(reference: np.ndarray, matching: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``[(R_0, M_0), (R_1, M_1), ...]``, level ``l`` halved ``l`` times (``cv2.pyrDown``).
+
+    Halving stops before the shorter side would drop below :data:`COARSEST_SIDE`. A
+    pixel ``x`` of level ``l`` is the pixel ``2^l x`` of level 0 (``pyrDown`` keeps the
+    even rows and columns of the smoothed image).
+    """
+    levels = [(reference, matching)]
+    while min(levels[-1][0].shape) // 2 >= COARSEST_SIDE:
+        levels.append(tuple(cv2.pyrDown(image) for image in levels[-1]))
+    return levels
+
+
+def _to_level(matrix: np.ndarray, level: int) -> np.ndarray:
+    """A full-size matrix expressed in the pixels of ``level``: ``S^-1 A S``, ``S = 2^l``."""
+    scaled = matrix.copy()
+    scaled[:, 2] /= 2.0 ** level
+    return scaled
+
+
+def _from_level(matrix: np.ndarray, level: int) -> np.ndarray:
+    scaled = matrix.copy()
+    scaled[:, 2] *= 2.0 ** level
+    return scaled
+
+
+def _ecc(reference: np.ndarray, matching: np.ndarray, start: np.ndarray, kind: str,
+         iterations: int) -> np.ndarray:
+    """One ECC solve from ``start``; the start itself if ECC does not converge."""
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, 1e-6)
+    warp = project(start, kind, reference.shape).astype(np.float32)
+    try:
+        _, warp = cv2.findTransformECC(reference, matching, warp, _ECC_MOTION[kind], criteria,
+                                       None, 1)
+    except cv2.error:  # "the algorithm stopped before its convergence": keep the start
+        return start
+    return project(warp.astype(np.float64), kind, reference.shape)
+
+
+def project(matrix: np.ndarray, kind: str, shape: tuple[int, int]) -> np.ndarray:
+    """The nearest matrix of ``kind`` (in the linear part), keeping where the centre goes.
+
+    ``translation`` drops the linear part, ``similarity`` keeps ``[[a, -b], [b, a]]``
+    with ``a``, ``b`` the means of the rotation-like entries, ``rigid`` additionally
+    divides by the scale ``sqrt(a^2 + b^2)``.
+    """
+    matrix = np.asarray(matrix, dtype=np.float64)
+    if kind in ("affine", "none"):
+        return matrix.copy() if kind == "affine" else identity()
+    linear = matrix[:, :2]
+    if kind == "translation":
+        new_linear = np.eye(2)
+    else:
+        a = (linear[0, 0] + linear[1, 1]) / 2
+        b = (linear[1, 0] - linear[0, 1]) / 2
+        if kind == "rigid":
+            norm = np.hypot(a, b)
+            a, b = (a / norm, b / norm) if norm > 0 else (1.0, 0.0)
+        new_linear = np.array([[a, -b], [b, a]])
+    centre = np.array([(shape[1] - 1) / 2, (shape[0] - 1) / 2])
+    target = linear @ centre + matrix[:, 2]
+    return np.column_stack([new_linear, target - new_linear @ centre])
+
+
+def similarity_matrix(angle_deg: float, scale: float, shift: tuple[float, float],
+                      shape: tuple[int, int]) -> np.ndarray:
+    """``A x = c + s R(angle) (x - c) + shift``: clockwise as displayed (y down), about the
+    image centre ``c = ((W - 1) / 2, (H - 1) / 2)``."""
+    theta = np.deg2rad(angle_deg)
+    linear = scale * np.array([[np.cos(theta), -np.sin(theta)],
+                               [np.sin(theta), np.cos(theta)]])
+    centre = np.array([(shape[1] - 1) / 2, (shape[0] - 1) / 2])
+    return np.column_stack([linear, centre - linear @ centre + np.asarray(shift, float)])
+
+
+def angle_and_scale(matrix: np.ndarray) -> tuple[float, float]:
+    """Rotation (degrees, clockwise as displayed) and scale of a matrix's similarity part."""
+    a = (matrix[0, 0] + matrix[1, 1]) / 2
+    b = (matrix[1, 0] - matrix[0, 1]) / 2
+    return float(np.degrees(np.arctan2(b, a))), float(np.hypot(a, b))
+
+
+def phase_estimate(reference: np.ndarray, matching: np.ndarray, kind: str) -> np.ndarray:
+    """Phase-correlation estimate of ``kind`` (``affine`` gets the similarity).
+
+    Rotation and scale come from the log-polar magnitude spectra, which a translation
+    leaves unchanged; the spectrum's symmetry leaves the angle ambiguous by 180 degrees,
+    so both are tried and the one whose translated result correlates best is kept.
+    """
+    shape = reference.shape
+    if kind == "translation":
+        return _with_translation(identity(), reference, matching)[0]
+    angle, scale = _rotation_scale(reference, matching)
+    if kind == "rigid":
+        scale = 1.0
+    candidates = [_with_translation(similarity_matrix(a, scale, (0, 0), shape), reference,
+                                    matching) for a in (angle, angle + 180.0)]
+    return max(candidates, key=lambda pair: pair[1])[0]
+
+
+def resample(matching: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """``M_pre(x) = M(A x)``: the matching image carried into the reference frame.
+
+    Linear interpolation, border replicate (``cv2.warpAffine`` with ``WARP_INVERSE_MAP``).
+    """
+    h, w = matching.shape[:2]
+    return cv2.warpAffine(matching, np.asarray(matrix, dtype=np.float64), (w, h),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def _with_translation(linear_only: np.ndarray, reference: np.ndarray,
+                      matching: np.ndarray) -> tuple[np.ndarray, float]:
+    """``linear_only`` with the translation found by phase correlation, and its score.
+
+    The score is the correlation coefficient of the reference and the resampled matching
+    over the pixels the matching image covers.
+    """
+    window = cv2.createHanningWindow(reference.shape[::-1], cv2.CV_64F)
+    rotated = resample(matching, linear_only).astype(np.float64)
+    (dx, dy), _ = cv2.phaseCorrelate(reference.astype(np.float64), rotated, window)
+    # rotated(x) ~ reference(x - d): the matching pixel of x is A (x + d)
+    matrix = linear_only.copy()
+    matrix[:, 2] += linear_only[:, :2] @ np.array([dx, dy])
+    return matrix, _score(reference, matching, matrix)
+
+
+def _score(reference: np.ndarray, matching: np.ndarray, matrix: np.ndarray) -> float:
+    h, w = reference.shape
+    inside = cv2.warpAffine(np.ones((h, w), np.float32), matrix, (w, h),
+                            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+    if inside.sum() < 16:
+        return -np.inf
+    a = reference[inside].astype(np.float64)
+    b = resample(matching, matrix)[inside].astype(np.float64)
+    a, b = a - a.mean(), b - b.mean()
+    denominator = np.sqrt((a * a).sum() * (b * b).sum())
+    return float((a * b).sum() / denominator) if denominator > 0 else -np.inf
+
+
+def _rotation_scale(reference: np.ndarray, matching: np.ndarray) -> tuple[float, float]:
+    """Rotation (degrees clockwise) and scale of ``A`` from log-polar magnitude spectra."""
+    h, w = reference.shape
+    side = max(h, w)
+    spectra = [_log_polar_spectrum(image, side) for image in (reference, matching)]
+    (shift_radius, shift_angle), _ = cv2.phaseCorrelate(*spectra)
+    # rows of the log-polar image: angle over 360 degrees; columns: log radius
+    angle = 360.0 * shift_angle / spectra[0].shape[0]
+    log_base = np.log(side / 2) / spectra[0].shape[1]
+    # a rotation of the image by theta rotates its spectrum by theta; the matching is
+    # the reference magnified by s (A scales by s), so its spectrum shrinks by s
+    scale = float(np.exp(-shift_radius * log_base))
+    return float(angle), scale
+
+
+def _log_polar_spectrum(image: np.ndarray, side: int) -> np.ndarray:
+    """The high-passed, centred magnitude spectrum of ``image`` in log-polar coordinates."""
+    h, w = image.shape
+    padded = np.zeros((side, side))
+    padded[:h, :w] = image * cv2.createHanningWindow((w, h), cv2.CV_64F)
+    magnitude = np.abs(np.fft.fftshift(np.fft.fft2(padded)))
+    fy, fx = np.meshgrid(np.linspace(-0.5, 0.5, side), np.linspace(-0.5, 0.5, side),
+                         indexing="ij")
+    ring = np.cos(np.pi * fx) * np.cos(np.pi * fy)
+    magnitude *= (1.0 - ring) * (2.0 - ring)  # Reddy & Chatterji's high-pass emphasis
+    centre = (side / 2, side / 2)
+    return cv2.warpPolar(np.log1p(magnitude), (side, POLAR_ANGLES), centre, side / 2,
+                         cv2.INTER_LINEAR | cv2.WARP_POLAR_LOG)
+
+
+def compose(matrix: np.ndarray, field: np.ndarray) -> np.ndarray:
+    """The displacement of ``M`` for an elastic field found on ``M_pre = resample(M, A)``.
+
+    With ``R(x) ~ M_pre(x + u(x)) = M(A (x + u(x)))``, the composed map is
+    ``x -> A (x + u(x))`` and its displacement ``A (x + u(x)) - x``.
+
+    Parameters
+    ----------
+    matrix : ndarray, shape (2, 3)
+    field : ndarray, shape (H, W, 2)
+        ``(dx, dy)`` px in the reference frame, of the pre-aligned pair.
+
+    Returns
+    -------
+    ndarray, shape (H, W, 2), float32
+    """
+    h, w = field.shape[:2]
+    gy, gx = np.mgrid[0:h, 0:w].astype(np.float64)
+    px, py = gx + field[..., 0], gy + field[..., 1]
+    a = np.asarray(matrix, dtype=np.float64)
+    mx = a[0, 0] * px + a[0, 1] * py + a[0, 2]
+    my = a[1, 0] * px + a[1, 1] * py + a[1, 2]
+    return np.stack([mx - gx, my - gy], axis=-1).astype(np.float32)
+
+
+def affine_field(matrix: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The displacement ``A x - x`` of a matrix on a grid, ``(H, W, 2)`` float32."""
+    return compose(matrix, np.zeros(tuple(shape) + (2,), np.float32))

@@ -1,0 +1,142 @@
+"""Pre-alignment numerics: estimating a global transform, resampling, composing."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from jacreg import prealign
+
+from .conftest import SAMPLES
+
+
+def _pair(name: str, size: int = 64):
+    folder = SAMPLES / str(size) / name
+    reference = cv2.imread(str(folder / "reference.png"), cv2.IMREAD_GRAYSCALE)
+    matching = cv2.imread(str(folder / "matching.png"), cv2.IMREAD_GRAYSCALE)
+    return reference, matching, np.load(folder / "field.npy")
+
+
+def _moved(reference: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """The matching image of a known ``A``: ``M(A x) = R(x)``, i.e. ``M = R(A^-1 y)``."""
+    h, w = reference.shape
+    return cv2.warpAffine(reference.astype(np.float32), cv2.invertAffineTransform(matrix),
+                          (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REFLECT)
+
+
+def _interior_epe(matrix: np.ndarray, field: np.ndarray) -> float:
+    border = field.shape[0] // 10
+    error = np.hypot(*(prealign.affine_field(matrix, field.shape[:2]) - field).transpose(2, 0, 1))
+    return float(error[border:-border, border:-border].mean())
+
+
+@pytest.mark.parametrize("angle, scale", [(35.0, 0.93), (-28.0, 1.08), (44.0, 1.0)])
+def test_recovers_a_known_similarity(angle, scale):
+    reference, _, _ = _pair("photo_translation", 128)
+    truth = prealign.similarity_matrix(angle, scale, (3.0, -2.0), reference.shape)
+    matrix = prealign.estimate(reference, _moved(reference, truth), "similarity")
+    found_angle, found_scale = prealign.angle_and_scale(matrix)
+    assert abs(found_angle - angle) <= 0.5
+    assert abs(found_scale / scale - 1) <= 0.01
+    assert _interior_epe(matrix, prealign.affine_field(truth, reference.shape)) <= 0.3
+
+
+@pytest.mark.parametrize("name", ["phantom_rot30_scale095", "phantom_rot45_scale110",
+                                  "photo_rot25_scale090", "photo_rot40_scale105"])
+def test_large_rotation_samples_are_recovered(name):
+    reference, matching, field = _pair(name)
+    matrix = prealign.estimate(reference, matching, "similarity")
+    angle, scale = (float(part.removeprefix("rot").removeprefix("scale"))
+                    for part in name.split("_")[1:])
+    found_angle, found_scale = prealign.angle_and_scale(matrix)
+    # the samples carry a small elastic part on top, so the fit is near, not at, the truth
+    assert abs(found_angle - angle) <= 1.0
+    assert abs(found_scale / (scale / 100) - 1) <= 0.015
+    exact = prealign.similarity_matrix(angle, scale / 100, (0, 0), reference.shape)
+    identity_epe = _interior_epe(prealign.identity(), field)
+    assert _interior_epe(matrix, field) <= _interior_epe(exact, field) + 0.15
+    assert _interior_epe(matrix, field) <= 0.05 * identity_epe
+
+
+def test_inverted_contrast_is_recovered_on_gradients_only():
+    reference, matching, field = _pair("photo_rot40_scale105")
+    inverted = 255 - matching
+    on_gradient = prealign.estimate(reference, inverted, "similarity")
+    assert _interior_epe(on_gradient, field) <= 0.5
+    on_intensity = prealign.estimate(reference, inverted, "similarity", on="intensity")
+    assert _interior_epe(on_intensity, field) > 5.0  # why the default compares gradients
+
+
+def test_translation_of_the_photo_pair():
+    reference, matching, _ = _pair("photo_translation")
+    matrix = prealign.estimate(reference, matching, "translation")
+    np.testing.assert_array_equal(matrix[:, :2], np.eye(2))
+    np.testing.assert_allclose(matrix[:, 2], [3.0, -2.0], atol=0.1)  # (1.5, -1) px at 32
+
+
+def test_rigid_has_no_scale_and_affine_finds_a_shear():
+    reference, _, _ = _pair("photo_translation", 128)
+    rotation = prealign.similarity_matrix(20.0, 1.0, (1.0, 2.0), reference.shape)
+    rigid = prealign.estimate(reference, _moved(reference, rotation), "rigid")
+    angle, scale = prealign.angle_and_scale(rigid)
+    assert abs(angle - 20.0) <= 0.5 and abs(scale - 1.0) <= 1e-9
+    linear = rotation[:, :2] @ np.array([[1.0, 0.08], [0.0, 0.95]])
+    centre = np.array([63.5, 63.5])  # the shear about the centre, then the same shift
+    sheared = np.column_stack([linear, centre - linear @ centre + [1.0, 2.0]])
+    affine = prealign.estimate(reference, _moved(reference, sheared), "affine")
+    field = prealign.affine_field(sheared, reference.shape)
+    assert _interior_epe(affine, field) <= 0.2
+    # a similarity cannot follow the shear: the affine fit is the better one
+    similarity = prealign.estimate(reference, _moved(reference, sheared), "similarity")
+    assert _interior_epe(similarity, field) > 3 * _interior_epe(affine, field)
+
+
+def test_none_is_the_identity_and_bad_arguments_say_so():
+    image = np.random.default_rng(0).random((32, 32))
+    np.testing.assert_array_equal(prealign.estimate(image, image, "none"), np.eye(2, 3))
+    with pytest.raises(ValueError, match="kind='shear' is not one of none, translation"):
+        prealign.estimate(image, image, "shear")
+    with pytest.raises(ValueError, match="one size"):
+        prealign.estimate(image, image[:16], "rigid")
+
+
+def test_resample_is_the_matching_image_at_a_x():
+    matching = np.arange(20 * 24, dtype=np.float32).reshape(20, 24)
+    matrix = np.array([[1.0, 0.0, 2.0], [0.0, 1.0, 1.0]])  # A x = x + (2, 1)
+    resampled = prealign.resample(matching, matrix)
+    np.testing.assert_array_equal(resampled[:-1, :-2], matching[1:, 2:])
+    np.testing.assert_array_equal(resampled[-1, :-2], matching[-1, 2:])  # border replicate
+
+
+def test_compose_equals_the_analytic_map():
+    h, w = 12, 16
+    matrix = np.array([[0.9, -0.2, 3.0], [0.15, 1.1, -2.0]])
+    shift = np.array([0.75, -1.25])
+    field = np.broadcast_to(shift.astype(np.float32), (h, w, 2))
+    composed = prealign.compose(matrix, field)
+    gy, gx = np.mgrid[0:h, 0:w].astype(float)
+    points = np.stack([gx, gy], axis=-1)
+    analytic = points @ matrix[:, :2].T + matrix[:, :2] @ shift + matrix[:, 2] - points
+    np.testing.assert_allclose(composed, analytic, atol=1e-5)
+    np.testing.assert_array_equal(prealign.compose(np.eye(2, 3), field), field)
+
+
+def test_compose_carries_the_matching_image_like_resample_then_field():
+    y, x = np.mgrid[0:48, 0:48].astype(np.float32)
+    matching = np.exp(-((x - 22) ** 2 + (y - 25) ** 2) / 60.0).astype(np.float32)
+    matrix = prealign.similarity_matrix(25.0, 1.1, (1.5, -0.5), matching.shape)
+    field = np.stack([2.0 * np.sin(y / 9), 1.5 * np.cos(x / 7)], axis=-1).astype(np.float32)
+
+    def remap(image, u):
+        return cv2.remap(image, x + u[..., 0], y + u[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+
+    two_steps = remap(prealign.resample(matching, matrix), field)
+    one_step = remap(matching, prealign.compose(matrix, field))
+    # equal up to the second interpolation of the two-step path (mean 7e-4 of a peak of 1)
+    assert np.abs(two_steps - one_step)[6:-6, 6:-6].mean() <= 1e-3
+    # the check can fail: adding the field to A x - x (instead of A (x + u) - x) is off
+    added = remap(matching, prealign.affine_field(matrix, matching.shape) + field)
+    assert np.abs(added - one_step)[6:-6, 6:-6].mean() > 5e-3
