@@ -45,7 +45,7 @@ def main() -> None:
     seconds = []
     for size in (32, 64, 128):
         for pair in PAIRS:
-            folder = SAMPLES / str(size) / pair
+            folder = SAMPLES / ("prealign" if "_scale" in pair else "") / str(size) / pair
             ref = cv2.imread(str(folder / "reference.png"), cv2.IMREAD_GRAYSCALE)
             mat = cv2.imread(str(folder / "matching.png"), cv2.IMREAD_GRAYSCALE)
             field = np.load(folder / "field.npy")

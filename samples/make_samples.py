@@ -136,7 +136,13 @@ DESCRIPTIONS = {
     "matching translated by (1.5, -1.0) px at 32 px, scaled with size/32.",
 }
 
-#: Pairs with a large rotation and scale (pre-alignment): name -> (degrees clockwise, scale).
+PAIRS = tuple(DESCRIPTIONS)
+"""Names of all generated pairs (of ``manifest.json``)."""
+
+#: Pairs with a large rotation and scale for pre-alignment: name -> (degrees clockwise, scale).
+#: They lie beyond the elastic stage's reach by design, so they live apart, in
+#: ``prealign/<size>/<pair>/`` with their own ``prealign/manifest.json``: what runs the
+#: registration over every pair of ``manifest.json`` (tests, benchmarks) does not take them.
 SIMILARITY_PAIRS = {
     "phantom_rot30_scale095": (30.0, 0.95),
     "phantom_rot45_scale110": (45.0, 1.10),
@@ -144,19 +150,20 @@ SIMILARITY_PAIRS = {
     "photo_rot40_scale105": (40.0, 1.05),
 }
 
+PREALIGN_SIZES = (32, 64, 128)
+"""Sizes of the pre-alignment pairs."""
+
 SIMILARITY_ELASTIC_PX = 0.5
 """Maximum of the elastic part of the similarity pairs, in px at ``REFERENCE_SIZE``."""
 
-for _name, (_angle, _scale) in SIMILARITY_PAIRS.items():
-    DESCRIPTIONS[_name] = (
-        f"{'Shepp-Logan phantom' if _name.startswith('phantom') else 'Textured photograph'}; "
-        f"matching rotated {_angle:g} deg clockwise (as displayed) and scaled by {_scale:g} "
-        "about the image centre, after a small elastic part (the elastic bumps, max 0.5 px "
-        "at 32 px, scaled with size/32)."
-    )
+PREALIGN_DESCRIPTIONS = {
+    name: f"{'Shepp-Logan phantom' if name.startswith('phantom') else 'Textured photograph'}; "
+    f"matching rotated {angle:g} deg clockwise (as displayed) and scaled by {scale:g} about "
+    "the image centre, after a small elastic part (the elastic bumps, max 0.5 px at 32 px, "
+    "scaled with size/32)."
+    for name, (angle, scale) in SIMILARITY_PAIRS.items()
+}
 
-PAIRS = tuple(DESCRIPTIONS)
-"""Names of all generated pairs."""
 
 Transform = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 Image = Callable[[np.ndarray, np.ndarray, int], np.ndarray]
@@ -675,16 +682,16 @@ def write_pair(
     np.save(folder / "field.npy", field)
 
 
-def manifest_entry(size: int, name: str) -> dict:
-    """Manifest record of one pair, paths relative to the samples folder."""
-    rel = f"{size}/{name}"
+def manifest_entry(size: int, name: str, prefix: str = "") -> dict:
+    """Manifest record of one pair, paths relative to the manifest's folder."""
+    rel = f"{prefix}{size}/{name}"
     return {
         "size": size,
         "pair": name,
         "reference": f"{rel}/reference.png",
         "matching": f"{rel}/matching.png",
         "field": f"{rel}/field.npy",
-        "description": DESCRIPTIONS[name],
+        "description": {**DESCRIPTIONS, **PREALIGN_DESCRIPTIONS}[name],
     }
 
 
@@ -695,12 +702,19 @@ def main(out_dir: Path = SAMPLES_DIR) -> None:
     printed for the matching image as is ("identity") and remapped by the
     field, both raw and after a 1 px Gaussian smoothing. Generation stops if
     the field does not clearly align the smoothed images or if the Jacobian
-    determinant of ``x + u(x)`` is not positive.
+    determinant of ``x + u(x)`` is not positive. The pre-alignment pairs go to
+    ``prealign/`` with their own ``prealign/manifest.json``.
     """
     print("size pair            identity remapped | smoothed: identity remapped | max|u| min detJ")
+    write_set(out_dir, SIZES, PAIRS)
+    write_set(out_dir / "prealign", PREALIGN_SIZES, tuple(SIMILARITY_PAIRS))
+
+
+def write_set(out_dir: Path, sizes: tuple[int, ...], pairs: tuple[str, ...]) -> None:
+    """Generate, check and write ``pairs`` at ``sizes`` and their ``manifest.json``."""
     manifest = []
-    for size in SIZES:
-        for name in PAIRS:
+    for size in sizes:
+        for name in pairs:
             reference, matching, field = make_pair(name, size)
             raw = check_pair(reference, matching, field)
             smooth = check_pair(reference, matching, field, sigma=1.0)

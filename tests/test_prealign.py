@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -12,7 +15,8 @@ from .conftest import SAMPLES
 
 
 def _pair(name: str, size: int = 64):
-    folder = SAMPLES / str(size) / name
+    """A bundled pair; the large-rotation ones are in ``samples/prealign/``."""
+    folder = SAMPLES / ("prealign" if "_scale" in name else "") / str(size) / name
     reference = cv2.imread(str(folder / "reference.png"), cv2.IMREAD_GRAYSCALE)
     matching = cv2.imread(str(folder / "matching.png"), cv2.IMREAD_GRAYSCALE)
     return reference, matching, np.load(folder / "field.npy")
@@ -140,3 +144,28 @@ def test_compose_carries_the_matching_image_like_resample_then_field():
     # the check can fail: adding the field to A x - x (instead of A (x + u) - x) is off
     added = remap(matching, prealign.affine_field(matrix, matching.shape) + field)
     assert np.abs(added - one_step)[6:-6, 6:-6].mean() > 5e-3
+
+
+PREALIGN_MANIFEST = json.loads((SAMPLES / "prealign" / "manifest.json").read_text())
+
+
+def test_prealign_samples_are_the_generators_and_follow_the_convention():
+    spec = importlib.util.spec_from_file_location("make_samples", SAMPLES / "make_samples.py")
+    make_samples = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(make_samples)
+    assert {(e["size"], e["pair"]) for e in PREALIGN_MANIFEST} == {
+        (size, pair) for size in (32, 64, 128) for pair in make_samples.SIMILARITY_PAIRS}
+    for entry in (e for e in PREALIGN_MANIFEST if e["size"] == 32):
+        reference, matching, field = _pair(entry["pair"], 32)
+        made = make_samples.make_pair(entry["pair"], 32)
+        np.testing.assert_array_equal(made[0], reference)
+        np.testing.assert_array_equal(made[1], matching)
+        np.testing.assert_allclose(made[2], field, atol=1e-5)
+        # reference(x) = matching(x + u(x)), on the smoothed interior
+        h, w = reference.shape
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        warped = cv2.remap(matching.astype(np.float32), gx + field[..., 0], gy + field[..., 1],
+                           cv2.INTER_LINEAR)
+        smooth = [cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0)[4:-4, 4:-4]
+                  for image in (reference, matching, warped)]
+        assert np.abs(smooth[0] - smooth[2]).mean() <= 0.15 * np.abs(smooth[0] - smooth[1]).mean()
