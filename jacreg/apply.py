@@ -164,8 +164,13 @@ def _write_new(path: Path, write, force: bool) -> None:
 
 
 def _write_image(path: str, image: np.ndarray) -> None:
-    if not cv2.imwrite(path, image):
-        raise ImageError(f"cannot write {Path(path).suffix} image {path}")
+    try:
+        written = cv2.imwrite(path, image)
+    except cv2.error:  # e.g. float pixels for a format of integers only
+        written = False
+    if not written:
+        raise ImageError(f"cannot write a {image.dtype} image as {Path(path).suffix} ({path}); "
+                         "convert the input to TIFF first")
 
 
 def _write_points(path: str, points: np.ndarray, mapped: np.ndarray) -> None:
@@ -219,6 +224,10 @@ def apply_run(run_folder: str | Path, images: list[str | Path], output: str | Pa
     targets = [folder / name for name in names]
     if point_array is not None:
         targets.append(folder / "points_mapped.csv")
+    for target in targets[:len(images)]:
+        if not cv2.haveImageWriter(str(target)):
+            raise ImageError(f"OpenCV cannot write {target.suffix} images ({target.name}); "
+                             "convert the input to PNG or TIFF first")
     existing = [t for t in targets if t.exists()]
     if existing and not force:
         raise OutputExistsError(f"{existing[0]} exists; use --force to replace it")

@@ -150,3 +150,19 @@ def test_refusals_are_one_line_and_write_nothing(run_folder, tmp_path):
     assert runner.invoke(main, [*args, "--force"]).exit_code == 0
     assert cv2.imread(str(mine)) is not None and other.read_text(encoding="utf-8") == "keep"
     assert sorted(p.name for p in out.iterdir()) == ["matching_warped.png", "notes.txt"]
+
+
+def test_cli_keeps_float_tiff_and_16_bit_png(run_folder, tmp_path):
+    gray = _matching()
+    cv2.imwrite(str(tmp_path / "real.tif"), gray.astype(np.float32) / 255)
+    cv2.imwrite(str(tmp_path / "deep.png"), gray.astype(np.uint16) * 257)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["apply", str(run_folder), str(tmp_path / "real.tif"),
+                                       str(tmp_path / "deep.png"), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    real = cv2.imread(str(out / "real_warped.tif"), cv2.IMREAD_UNCHANGED)
+    deep = cv2.imread(str(out / "deep_warped.png"), cv2.IMREAD_UNCHANGED)
+    assert real.dtype == np.float32 and deep.dtype == np.uint16
+    warped = cv2.imread(str(run_folder / "warped.png"), cv2.IMREAD_UNCHANGED).astype(float)
+    assert np.abs(real * 255 - warped).max() <= 0.5 + 1e-4
+    assert np.abs(deep / 257 - warped).max() <= 1.0
