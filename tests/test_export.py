@@ -122,3 +122,12 @@ def test_missing_simpleitk_names_the_extra(run_folder, tmp_path, monkeypatch):
     assert result.exit_code == 2
     assert "needs SimpleITK: pip install 'jacreg[io]'" in result.output
     assert not list(tmp_path.iterdir())
+
+
+def test_nifti_header_is_an_ants_displacement_field(run_folder, tmp_path):
+    # ANTs reads a 2D warp as a 5-D NIfTI: x, y, z = 1, t = 1, 2 vector components,
+    # intent NIFTI_INTENT_VECTOR (1007), float32
+    header = export_field(run_folder, tmp_path / "field.nii").read_bytes()[:348]
+    assert list(np.frombuffer(header[40:56], "<i2")) == [5, 32, 32, 1, 1, 2, 1, 1]
+    assert np.frombuffer(header[68:70], "<i2")[0] == 1007
+    assert np.frombuffer(header[70:72], "<i2")[0] == 16  # DT_FLOAT32
