@@ -215,7 +215,6 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
               f"see {result.folder / 'summary.csv'}", 1)
 
 
-
 def _pair_config(config: Path | None, reference: Path | None, matching: Path | None,
                  output: Path | None, overrides: tuple[str, ...]):
     """The config of ``jacreg run --reference A --matching B``, and its output folder.
