@@ -18,7 +18,6 @@ FAST_SETS = ["--set", "preprocess.blur.count=4", "--set", "stop.max_iterations=2
              "--set", "output.pictures=none"]
 
 
-@pytest.mark.slow
 def test_pair_run_equals_the_run_of_a_two_key_config(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     paths = sample_paths("translation")
