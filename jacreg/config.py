@@ -151,6 +151,11 @@ class OptimizeConfig(_Section):
     keep_inside: bool = Field(
         True, description="Keep nodes within a margin of the image (a tenth of a side, >= 2 px)."
     )
+    outside: Literal["replicate", "zero"] = Field(
+        "replicate",
+        description="What the reference's fields read outside the image: the border's values, "
+        "or zero (the thesis preset: a node that leaves the image stops).",
+    )
 
 
 class StopConfig(_Section):
@@ -213,6 +218,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "near_zero": 1e-9,
             "gradient": "forward",
             "keep_inside": False,
+            "outside": "zero",
             "regularization": {
                 "kind": "neighbour-average",
                 "weight": 1.0,

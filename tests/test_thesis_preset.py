@@ -149,10 +149,15 @@ def test_keep_inside_is_an_option_off_in_the_thesis_preset():
     assert resolve({"preset": "thesis"}).optimize.keep_inside is False
 
 
-def _moved(settings: dict) -> np.ndarray:
-    cfg = resolve({"preset": "thesis", "multiscale": {"enabled": False}}, settings)
+def _moved(settings: dict, multiscale: bool = False) -> np.ndarray:
+    cfg = resolve({"preset": "thesis", "multiscale": {"enabled": multiscale}}, settings)
     result = register(_photo("reference"), _photo("matching"), cfg)
     return np.hypot(*np.moveaxis(result.final - result.original, -1, 0))
+
+
+def _ring_and_inner(moved: np.ndarray) -> tuple[float, float]:
+    ring = np.concatenate([moved[0], moved[-1], moved[1:-1, 0], moved[1:-1, -1]])
+    return float(ring.mean()), float(moved[1:-1, 1:-1].mean())
 
 
 def test_thesis_preset_border_without_forward_neighbour_barely_moves():
@@ -163,3 +168,13 @@ def test_thesis_preset_border_without_forward_neighbour_barely_moves():
     # with central differences (today's default) the same row moves like the inner nodes
     central = _moved({"optimize.gradient": "central"})
     assert central[-1, 1:-1].mean() > 0.5 * central[1:-1, 1:-1].mean()
+
+
+def test_thesis_preset_outer_ring_moves_less_than_half_the_inner_nodes():
+    # the preset's fields read zero beyond the image, so a node that leaves it stops; with
+    # replicated borders the top row and left column slide out of the image instead
+    ring, inner = _ring_and_inner(_moved({}, multiscale=True))
+    assert ring < 0.5 * inner
+    ring_replicated, inner_replicated = _ring_and_inner(
+        _moved({"optimize.outside": "replicate"}, multiscale=True))
+    assert ring_replicated > inner_replicated

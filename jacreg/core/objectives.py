@@ -254,9 +254,9 @@ def evaluate_rows(
     vector operation as one pass over contiguous arrays rather than many short
     loops over a trailing axis of length 2.
     """
-    values = sample(fields.values, positions)  # (h, W, 4): G_x, G_y, R, s
+    values = sample(fields.values, positions, config.outside)  # (h, W, 4): G_x, G_y, R, s
     # (h, W, 2) complex: grad G_x, grad G_y
-    derivs = sample(fields.derivatives, positions).view(np.complex64)
+    derivs = sample(fields.derivatives, positions, config.outside).view(np.complex64)
     gradient = values.view(np.complex64)[..., 0]  # G = G_x + i G_y
     m_x, m_y = nodes.m_x[rows], nodes.m_y[rows]
     # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det

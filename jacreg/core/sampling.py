@@ -50,15 +50,24 @@ def edge_normalize(
     return grad_x / norm, grad_y / norm
 
 
-def sample(fields: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """Bilinear samples of a ``(H, W, C)`` field at ``(H, W, 2)`` positions (x, y)."""
+#: ``optimize.outside``: how :func:`sample` reads a field beyond the image.
+BORDERS = {"replicate": cv2.BORDER_REPLICATE, "zero": cv2.BORDER_CONSTANT}
+
+
+def sample(fields: np.ndarray, positions: np.ndarray, outside: str = "replicate") -> np.ndarray:
+    """Bilinear samples of a ``(H, W, C)`` field at ``(H, W, 2)`` positions (x, y).
+
+    ``outside`` is ``'replicate'`` (the border's values continue) or ``'zero'``
+    (the field is 0 beyond the image, blended bilinearly across the last pixel).
+    """
     # a two-channel float map is what remap reads natively: no copies of x and y
     return cv2.remap(
         fields,
         np.ascontiguousarray(positions, dtype=np.float32),
         None,
         interpolation=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
+        borderMode=BORDERS[outside],
+        borderValue=0,
     )
 
 

@@ -71,6 +71,7 @@ class StepSettings:
     regularization: RegularizationSettings = field(default_factory=RegularizationSettings)
     gradient: str = "central"
     keep_inside: bool = True
+    outside: str = "replicate"
 
     @classmethod
     def coerce(cls, source: Any) -> StepSettings:
