@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 
 import jacreg
-from jacreg.schedule import as_config
+from jacreg.methods import as_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "samples"

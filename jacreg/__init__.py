@@ -1,20 +1,21 @@
 """jacreg: elastic registration of 2D gray images along the Jacobian nullset.
 
 The public surface is small: :func:`register` runs the whole pipeline on numpy
-arrays and returns a :class:`RegistrationResult`; :func:`load_config` and
+arrays and returns a :class:`Registration`; :func:`load_config` and
 :func:`run_experiment` do what ``jacreg run`` does.
 """
 
-__version__ = "0.1.0"
-
-from .config import RunConfig, load_config, resolve  # noqa: E402
-from .errors import ConfigError, ImageError, JacregError, UsageError  # noqa: E402
-from .schedule import RegistrationResult, register  # noqa: E402
+from ._version import __version__
+from .config import RunConfig, load_config, resolve
+from .errors import ConfigError, ImageError, JacregError, UsageError
+from .methods import register
+from .result import Registration, RegistrationResult
 
 __all__ = [
     "ConfigError",
     "ImageError",
     "JacregError",
+    "Registration",
     "RegistrationResult",
     "RunConfig",
     "UsageError",

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import click
 
-from . import __version__
+from ._version import __version__
 from .config import dump_yaml, load_config, load_yaml, resolve
 from .errors import JacregError, JacregNotice, JacregWarning, UsageError
 from .io import check_input_files

@@ -34,7 +34,7 @@ import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 from .errors import OutputExistsError, OutputFolderError, OutputInUseError, RunError
 
 #: The stamp file that marks a folder as written by jacreg.

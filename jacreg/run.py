@@ -13,10 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from .config import RunConfig, dump_yaml, load_config
 from .errors import ConfigError, JacregWarning
 from .io import read_field, read_pair, write_json, write_png
+from .methods import register
 from .nullset import crossing_points, label_regions, sign_classes
 from .outputs import staged_folder
 from .plots import (
@@ -35,13 +36,8 @@ from .plots import (
     write_image_picture,
     write_snapshots,
 )
-from .schedule import RegistrationResult, register
+from .result import HISTORY_COLUMNS, Registration
 from .sizing import warn_if_slow
-
-HISTORY_COLUMNS = (
-    "cycle", "blur", "iteration", "total_iteration", "sad", "md", "mad", "cost",
-    "mean_step", "regions", "crossings", "downsample",
-)
 
 
 def default_output(config_path: Path, config: RunConfig) -> Path:
@@ -69,7 +65,7 @@ def write_history(path: Path, history: list[dict]) -> None:
         writer.writerows(history)
 
 
-def write_nodes(path: Path, result: RegistrationResult) -> None:
+def write_nodes(path: Path, result: Registration) -> None:
     """``nodes.npz``: positions, the dense field, and the decomposition per cycle end."""
     labels = [label_regions(classes)[0] for classes in result.cycle_classes]
     crossings = result.cycle_crossings
@@ -94,7 +90,7 @@ BASIC_PICTURES = ("difference_before.png", "difference.png", "grid.png", "sad.pn
 DATA_PNGS = ("warped.png", "reference.png", "matching.png")
 
 
-def picture_jobs(result: RegistrationResult) -> list[tuple[tuple[str, ...], Callable]]:
+def picture_jobs(result: Registration) -> list[tuple[tuple[str, ...], Callable]]:
     """``(file names, draw(folder))`` of every optional picture of ``result``, in order.
 
     Each job draws at a bounded size (:mod:`jacreg.plots`), so the picture stage
@@ -151,7 +147,7 @@ def _mean(values: np.ndarray, mask: np.ndarray) -> float:
     return float(values[mask].mean()) if mask.any() else float("nan")
 
 
-def _plot_jacobian(path: Path, result: RegistrationResult) -> None:
+def _plot_jacobian(path: Path, result: Registration) -> None:
     first = result.decomposition_first
     final_classes = sign_classes(result.det_final, result.config.optimize.near_zero)
     plot_sign_classes(path, [
@@ -160,7 +156,7 @@ def _plot_jacobian(path: Path, result: RegistrationResult) -> None:
     ])
 
 
-def _plot_csp(path: Path, result: RegistrationResult) -> None:
+def _plot_csp(path: Path, result: Registration) -> None:
     """``csp.png`` of the preprocessed pair, averaged down to at most 256 px per side.
 
     The scatterplot splats two triangles per pixel cell; at full size a 2048 px
@@ -173,7 +169,7 @@ def _plot_csp(path: Path, result: RegistrationResult) -> None:
              display_image(result.matching_pre, scale))
 
 
-def write_pictures(folder: Path, result: RegistrationResult,
+def write_pictures(folder: Path, result: Registration,
                    log: logging.Logger | None = None) -> list[str]:
     """The PNGs of a run (see the README's output list); returns the names skipped.
 
@@ -210,7 +206,7 @@ def _skip(log: logging.Logger | None, names: Sequence[str], exc: BaseException) 
     warnings.warn(message, JacregWarning, stacklevel=3)
 
 
-def write_result(folder: Path, result: RegistrationResult, log: logging.Logger) -> None:
+def write_result(folder: Path, result: Registration, log: logging.Logger) -> None:
     """Write every output file of a run into ``folder`` (which exists).
 
     Order matters. ``metrics.json`` is how a sweep recognises a finished run,
@@ -254,7 +250,7 @@ def run_experiment(
     overrides: list[str] | None = None,
     force: bool = False,
     progress: bool = True,
-) -> tuple[Path, RegistrationResult]:
+) -> tuple[Path, Registration]:
     """Run one experiment and write its output folder.
 
     Parameters
@@ -273,7 +269,7 @@ def run_experiment(
 
     Returns
     -------
-    (Path, RegistrationResult)
+    (Path, Registration)
     """
     inputs: list[str | Path] = []  # never inside the output folder
     if isinstance(config, RunConfig):

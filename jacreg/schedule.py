@@ -1,26 +1,25 @@
-"""The multi-scale driver (METHOD section 6) and the Python entry point :func:`register`.
+"""The multi-scale driver (METHOD section 6).
 
 The driver knows nothing of the optimizer's insides: it preprocesses the pair
 for each blur count of the schedule, hands the cycle solver the fields and the
-previous cycle's node positions, and collects what comes back.
+previous cycle's node positions, and collects what comes back. It reports its
+progress as :class:`Event` s to a callback and draws nothing itself (the CLI
+attaches its progress bar to the callback, :mod:`jacreg._progress`).
 """
 
 from __future__ import annotations
 
+import enum
+import functools
 import os
 import tempfile
-import time
-import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from . import __version__
-from .config import OptimizeConfig, RunConfig, blur_schedule, resolve
-from .errors import ConfigError, JacregWarning
-from .io import check_field, check_pair
+from .config import OptimizeConfig, RunConfig, blur_schedule
 from .jacobian import NodeFeatures, ReferenceFields, evaluate, node_features, reference_fields
 from .levels import (
     downsample,
@@ -33,30 +32,11 @@ from .levels import (
     level_stop,
     resample_positions,
 )
-from .metrics import (
-    endpoint_error,
-    map_jacobian_min,
-    mse,
-    mutual_information,
-    ncc,
-)
 from .nullset import Decomposition, crossing_points, decompose
-from .optimize import CycleResult, IterationRecord, fold_fraction, identity_positions, run_cycle
+from .optimize import CycleResult, IterationRecord, identity_positions, run_cycle
 from .preprocess import blur_pair, diffuse_pair
-from .render import Rendering, render
 
 CycleSolver = Callable[..., CycleResult]
-
-
-@dataclass
-class CycleSummary:
-    """One cycle of the schedule, as reported in ``metrics.json``."""
-
-    blur: int
-    iterations: int
-    stop_reason: str
-    optimize_time_s: float
-    downsample: int = 1  # factor f of the cycle's mesh (1: a node per pixel)
 
 
 @dataclass
@@ -92,62 +72,44 @@ class ScheduleOutcome:
     nodes: Any
 
 
-@dataclass
-class RegistrationResult:
-    """Everything a run produced; the CLI's writers and the Python API share it.
+class Stage(enum.Enum):
+    """The moments the driver reports to its callback."""
+
+    CYCLE_START = "cycle start"
+    ITERATION_END = "iteration end"
+    CYCLE_END = "cycle end"
+
+
+@dataclass(frozen=True)
+class Event:
+    """One progress report of :func:`run_schedule`.
 
     Attributes
     ----------
-    original, final : ndarray, shape (H, W, 2)
-        Node positions (x, y) before and after the run.
-    cycle_positions : list of ndarray
-        Node positions at the end of each cycle. In large runs all but the last
-        are read-only memory maps of unlinked temporary files (see :func:`spilled`).
-    history : list of dict
-        One row per iteration (the columns of ``sad.csv``).
-    rendering : Rendering
-        ``warped`` image, dense ``field`` and ``covered`` mask in the reference frame.
-    metrics : dict
-        The contents of ``metrics.json``.
+    stage : Stage
+        What just happened.
+    cycle : int
+        Index of the cycle (0-based) among ``cycles``.
+    cycles : int
+        Cycles in the blur schedule.
+    blur : int
+        The cycle's blur count.
+    factor : int
+        The cycle's downsampling factor (1: a node per pixel).
+    record : IterationRecord or None
+        The iteration's logged figures (``ITERATION_END`` only).
     """
 
-    config: RunConfig
-    reference: np.ndarray
-    matching: np.ndarray
-    reference_pre: np.ndarray
-    matching_pre: np.ndarray
-    original: np.ndarray
-    final: np.ndarray
-    cycle_positions: list[np.ndarray]
-    cycles: list[CycleSummary]
-    history: list[dict[str, Any]]
-    rendering: Rendering
-    det_initial: np.ndarray
-    det_final: np.ndarray
-    decomposition_first: Decomposition | None = None
-    decomposition_last: Decomposition | None = None
-    cycle_classes: list[np.ndarray] = field(default_factory=list)
-    cycle_crossings: list[np.ndarray] = field(default_factory=list)
-    snapshots: list[tuple[int, np.ndarray]] = field(default_factory=list)
-    metrics: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def warped(self) -> np.ndarray:
-        """The matching image carried into the reference frame by the final mesh."""
-        return self.rendering.warped
-
-    @property
-    def field(self) -> np.ndarray:
-        """Dense displacement (dx, dy) in the reference frame, for ``cv2.remap``."""
-        return self.rendering.field
+    stage: Stage
+    cycle: int
+    cycles: int
+    blur: int
+    factor: int
+    record: IterationRecord | None = None
 
 
-def _progress_bar(enabled: bool, cycles: int):
-    if not enabled:
-        return None
-    from tqdm.auto import tqdm
-
-    return tqdm(total=cycles, desc="jacreg", unit="cycle", leave=False, dynamic_ncols=True)
+#: What :func:`run_schedule` calls with each :class:`Event`.
+Callback = Callable[[Event], None]
 
 
 def cycle_settings(config: RunConfig, blur: int) -> OptimizeConfig:
@@ -206,7 +168,7 @@ def run_schedule(
     config: RunConfig,
     *,
     solver: CycleSolver = run_cycle,
-    progress: bool = False,
+    callback: Callback | None = None,
 ) -> ScheduleOutcome:
     """Run the cycles of the blur schedule, each from the previous cycle's positions.
 
@@ -215,57 +177,47 @@ def run_schedule(
     memory does not grow with the number of cycles. With
     ``multiscale.downsample`` a blurred cycle runs on a coarser mesh
     (:mod:`jacreg.levels`); what is kept of it is converted to full size.
+    ``callback`` gets an :class:`Event` at each cycle's start and end and
+    after every iteration.
     """
     schedule = blur_schedule(config)
     diffused = diffuse_pair(reference, matching, config.preprocess)
     shape = reference.shape
     positions = None  # node positions on the current level's grid
     ends: list[CycleEnd] = []
-    bar = _progress_bar(progress, len(schedule))
     first = None
-    try:
-        for index, blur in enumerate(schedule):
-            pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
-            factor = level_factor(blur, shape, config.multiscale)
-            level = level_shape(shape, factor)
-            settings = level_settings(cycle_settings(config, blur), factor)
-            fields = reference_fields(downsample(pre[0], level), settings)
-            nodes = node_features(downsample(pre[1], level), settings,
-                                  information_scale(settings, factor))
-            positions = (identity_positions(level) if positions is None
-                         else resample_positions(positions, level))
-            if bar is not None:
-                size = f" at 1/{factor} size" if factor > 1 else ""
-                bar.set_description(f"cycle {index + 1}/{len(schedule)} blur {blur}{size}")
-
-            def tick(record: IterationRecord) -> None:
-                if bar is not None and record.iteration % 10 == 0:
-                    bar.set_postfix(it=record.iteration, sad=f"{record.sad:.3g}", refresh=False)
-                    bar.refresh()
-
-            cycle = solver(
-                fields, nodes, positions, settings, level_stop(config.stop, factor), config.mode,
-                snapshot_every=config.output.snapshots, on_iteration=tick,
-            )
-            if first is None:
-                first = ((cycle.det_initial, cycle.decomposition_initial) if factor == 1
-                         else _full_size_state(pre, identity_positions(shape), config, blur)[2:])
-            ends.append(CycleEnd(
-                blur, resample_positions(cycle.positions, shape), cycle.records,
-                cycle.stop_reason, cycle.optimize_time_s,
-                full_size_labels(cycle.decomposition_final.classes, shape),
-                full_size_points(crossing_points(cycle.decomposition_final), level, shape),
-                [(it, resample_positions(pos, shape)) for it, pos in cycle.snapshots],
-                downsample=factor,
-            ))
-            positions = cycle.positions
-            if len(ends) > 1:  # only the newest end is needed in memory
-                ends[-2].positions = spilled(ends[-2].positions)
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
+    for index, blur in enumerate(schedule):
+        pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
+        factor = level_factor(blur, shape, config.multiscale)
+        level = level_shape(shape, factor)
+        settings = level_settings(cycle_settings(config, blur), factor)
+        fields = reference_fields(downsample(pre[0], level), settings)
+        nodes = node_features(downsample(pre[1], level), settings,
+                              information_scale(settings, factor))
+        positions = (identity_positions(level) if positions is None
+                     else resample_positions(positions, level))
+        report = _reporter(callback, index, len(schedule), blur, factor)
+        report(Stage.CYCLE_START)
+        cycle = solver(
+            fields, nodes, positions, settings, level_stop(config.stop, factor), config.mode,
+            snapshot_every=config.output.snapshots,
+            on_iteration=functools.partial(report, Stage.ITERATION_END),
+        )
+        if first is None:
+            first = ((cycle.det_initial, cycle.decomposition_initial) if factor == 1
+                     else _full_size_state(pre, identity_positions(shape), config, blur)[2:])
+        ends.append(CycleEnd(
+            blur, resample_positions(cycle.positions, shape), cycle.records,
+            cycle.stop_reason, cycle.optimize_time_s,
+            full_size_labels(cycle.decomposition_final.classes, shape),
+            full_size_points(crossing_points(cycle.decomposition_final), level, shape),
+            [(it, resample_positions(pos, shape)) for it, pos in cycle.snapshots],
+            downsample=factor,
+        ))
+        positions = cycle.positions
+        if len(ends) > 1:  # only the newest end is needed in memory
+            ends[-2].positions = spilled(ends[-2].positions)
+        report(Stage.CYCLE_END)
     det_final, last = cycle.det_final, cycle.decomposition_final
     if factor > 1:  # a schedule that ends blurred: the last state and fields at full size
         fields, nodes, det_final, last = _full_size_state(pre, ends[-1].positions, config, blur)
@@ -276,6 +228,16 @@ def run_schedule(
         decomposition_first=first[1], decomposition_last=last,
         preprocessed=pre, fields=fields, nodes=nodes,
     )
+
+
+def _reporter(callback: Callback | None, index: int, cycles: int, blur: int,
+              factor: int) -> Callable[..., None]:
+    """``report(stage, record=None)`` sending one cycle's :class:`Event` s to ``callback``."""
+    def report(stage: Stage, record: IterationRecord | None = None) -> None:
+        if callback is not None:
+            callback(Event(stage, index, cycles, blur, factor, record))
+
+    return report
 
 
 def _full_size_state(pre: tuple[np.ndarray, np.ndarray], positions: np.ndarray,
@@ -289,186 +251,3 @@ def _full_size_state(pre: tuple[np.ndarray, np.ndarray], positions: np.ndarray,
     fields, nodes = reference_fields(pre[0], settings), node_features(pre[1], settings)
     det = evaluate(fields, nodes, positions, settings).det
     return fields, nodes, det, decompose(det, positions, settings.near_zero)
-
-
-def _objective_totals(outcome: ScheduleOutcome, positions: np.ndarray,
-                      config: OptimizeConfig) -> tuple[float, float]:
-    """SAD and total cost of the last cycle's objective with the nodes at ``positions``."""
-    ev = evaluate(outcome.fields, outcome.nodes, positions, config)
-    return float(np.abs(ev.det).sum()), float(ev.cost.sum())
-
-
-def register(
-    reference: np.ndarray,
-    matching: np.ndarray,
-    config: RunConfig | dict[str, Any] | None = None,
-    *,
-    ground_truth: np.ndarray | None = None,
-    progress: bool = False,
-) -> RegistrationResult:
-    """Register ``matching`` onto ``reference`` with the Jacobian-nullset method.
-
-    Parameters
-    ----------
-    reference, matching : ndarray, shape (H, W)
-        Gray images, scaled to [0, 1] by type or data range (:func:`jacreg.io.unit_scale`).
-    config : RunConfig or dict, optional
-        A resolved config, or a mapping of (nested or dotted) overrides of the
-        defaults, e.g. ``{"mode": "local-rigid", "preset": "thesis"}``.
-    ground_truth : ndarray, shape (H, W, 2), optional
-        Known field with ``reference(x) = matching(x + u(x))``; adds EPE metrics.
-    progress : bool
-        Show a tqdm progress bar on stderr.
-
-    Returns
-    -------
-    RegistrationResult
-
-    Examples
-    --------
-    >>> import numpy as np, jacreg
-    >>> y, x = np.mgrid[0:32, 0:32]
-    >>> ref = np.exp(-((x - 15) ** 2 + (y - 16) ** 2) / 40.0)
-    >>> mat = np.exp(-((x - 16) ** 2 + (y - 16) ** 2) / 40.0)
-    >>> result = jacreg.register(ref, mat, {"preprocess.blur.count": 4})
-    >>> result.warped.shape
-    (32, 32)
-    """
-    if not isinstance(config, RunConfig):
-        config = as_config(config)
-    started = time.perf_counter()
-    reference, matching = check_pair(reference, matching)
-    if ground_truth is not None:
-        ground_truth = check_field(ground_truth, reference.shape)
-    if config.method != "jacobian":
-        from .baselines import register_baseline
-
-        return register_baseline(reference, matching, config, ground_truth=ground_truth,
-                                 started=started)
-    outcome = run_schedule(reference, matching, config, progress=progress)
-    cycles = outcome.cycles
-    original = identity_positions(reference.shape)
-    final = cycles[-1].positions
-    # the objective's figures first, so the fields are freed before the rendering
-    sad_start, cost_start = _objective_totals(outcome, original, config.optimize)
-    sad_end, cost_end = _objective_totals(outcome, final, config.optimize)
-    outcome.fields = outcome.nodes = None
-    rendering = render(matching, final)
-    history = []
-    snapshots = []
-    offset = 0
-    for index, cycle in enumerate(cycles):
-        for record in cycle.records:
-            row = {"cycle": index, "blur": cycle.blur, "iteration": record.iteration,
-                   "total_iteration": offset + record.iteration}
-            row.update({k: v for k, v in vars(record).items() if k != "iteration"})
-            row["downsample"] = cycle.downsample
-            history.append(row)
-        snapshots.extend((offset + it, pos) for it, pos in cycle.snapshots)
-        offset += cycle.iterations
-    result = RegistrationResult(
-        config=config,
-        reference=reference,
-        matching=matching,
-        reference_pre=outcome.preprocessed[0],
-        matching_pre=outcome.preprocessed[1],
-        original=original,
-        final=final,
-        cycle_positions=[c.positions for c in cycles],
-        cycles=[CycleSummary(c.blur, c.iterations, c.stop_reason, c.optimize_time_s,
-                             c.downsample)
-                for c in cycles],
-        history=history,
-        rendering=rendering,
-        det_initial=outcome.det_initial,
-        det_final=outcome.det_final,
-        decomposition_first=outcome.decomposition_first,
-        decomposition_last=outcome.decomposition_last,
-        cycle_classes=[c.classes for c in cycles],
-        cycle_crossings=[c.crossings for c in cycles],
-        snapshots=snapshots,
-    )
-    result.metrics = compute_metrics(
-        result,
-        sad=(sad_start, sad_end),
-        cost=(cost_start, cost_end),
-        ground_truth=ground_truth,
-        wall_time_s=time.perf_counter() - started,
-    )
-    return result
-
-
-#: ``diverged``: the NCC after the run is below the NCC before by more than this.
-DIVERGED_NCC = 0.01
-
-
-def compute_metrics(
-    result: RegistrationResult,
-    *,
-    sad: tuple[float, float] | None,
-    cost: tuple[float, float] | None,
-    ground_truth: np.ndarray | None,
-    wall_time_s: float,
-) -> dict[str, Any]:
-    """The figures of ``metrics.json`` (see the README for each key)."""
-    ref, mat = result.reference, result.matching
-    covered = result.rendering.covered
-    warped = result.rendering.warped
-    metrics: dict[str, Any] = {
-        "method": result.config.method,
-        "mode": result.config.mode,
-        "sad_initial": sad[0] if sad else None,
-        "sad_final": sad[1] if sad else None,
-        "cost_initial": cost[0] if cost else None,
-        "cost_final": cost[1] if cost else None,
-        "ncc_before": ncc(ref, mat, covered),
-        "ncc_after": ncc(ref, warped, covered),
-        "mse_before": mse(ref, mat, covered),
-        "mse_after": mse(ref, warped, covered),
-        "mi_before": mutual_information(ref[covered], mat[covered]),
-        "mi_after": mutual_information(ref[covered], warped[covered]),
-        "coverage": float(covered.mean()),
-        "fold_fraction": fold_fraction(result.final),
-        "jacobian_min": map_jacobian_min(result.rendering.field),
-        "mean_displacement_px": float(
-            np.linalg.norm(result.final - result.original, axis=-1).mean()
-        ),
-        "iterations": int(sum(c.iterations for c in result.cycles)),
-        "cycles": [vars(c) for c in result.cycles],
-        "wall_time_s": wall_time_s,
-        "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
-        "jacreg_version": __version__,
-    }
-    metrics["diverged"] = bool(metrics["ncc_after"] < metrics["ncc_before"] - DIVERGED_NCC)
-    if metrics["diverged"]:
-        warnings.warn(
-            "the registration made the images less similar than not moving (NCC "
-            f"{metrics['ncc_before']:.2f} -> {metrics['ncc_after']:.2f}); the result is "
-            "probably not usable: compare the settings with the defaults (jacreg validate)"
-            + ("; the thesis preset can do this by design"
-               if result.config.preset == "thesis" else ""),
-            JacregWarning, stacklevel=3)
-    if ground_truth is not None:
-        truth = np.asarray(ground_truth, dtype=np.float64)
-        epe = endpoint_error(result.rendering.field, truth)
-        epe_identity = endpoint_error(np.zeros_like(truth), truth)
-        metrics.update(
-            epe_mean=epe,
-            epe_identity=epe_identity,
-            epe_ratio=epe / epe_identity if epe_identity > 0 else None,
-        )
-    return metrics
-
-
-def as_config(overrides: dict[str, Any] | None) -> RunConfig:
-    """A :class:`RunConfig` from nested and/or dotted overrides of the defaults."""
-    if isinstance(overrides, (str, os.PathLike)):
-        raise ConfigError(f"register() takes a RunConfig or a mapping of config keys, not the "
-                          f"path {str(overrides)!r}; read a file with jacreg.load_config(path)")
-    if overrides is not None and not isinstance(overrides, dict):
-        raise ConfigError(f"register() takes a RunConfig or a mapping of config keys, "
-                          f"not {type(overrides).__name__}")
-    overrides = dict(overrides or {})
-    dotted = {k: v for k, v in overrides.items() if "." in k}
-    nested = {k: v for k, v in overrides.items() if "." not in k}
-    return resolve(nested, dotted)

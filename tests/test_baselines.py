@@ -1,5 +1,6 @@
 """Baselines beside the method: field convention, result completeness, `jacreg run`."""
 
+import functools
 import json
 import sys
 
@@ -9,10 +10,10 @@ import pytest
 from click.testing import CliRunner
 
 import jacreg
-from jacreg import baselines
-from jacreg.baselines import SOLVERS, Flow, invert_field, pyramid_levels, warp
 from jacreg.cli import main
 from jacreg.errors import MissingExtraError, RunError
+from jacreg.methods import METHODS, baselines
+from jacreg.methods.baselines import SOLVERS, Flow, invert_field, pyramid_levels, warp
 from jacreg.metrics import endpoint_error
 from jacreg.optimize import identity_positions
 
@@ -105,7 +106,7 @@ def test_non_finite_field_is_a_run_error(monkeypatch, shifted_pair):
     def broken(reference, matching):
         return Flow(np.full((*reference.shape, 2), np.nan, dtype=np.float32), 0, 0.0)
 
-    monkeypatch.setitem(baselines.SOLVERS, "opencv-dis", broken)
+    monkeypatch.setitem(METHODS, "opencv-dis", functools.partial(baselines.register_flow, broken))
     reference, matching, _ = shifted_pair
     with pytest.raises(RunError, match="NaN or infinite"):
         jacreg.register(reference, matching, {"method": "opencv-dis"})

@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
+from jacreg.methods import as_config
 from jacreg.metrics import endpoint_error, entropy, map_jacobian_min, mutual_information
 from jacreg.optimize import fold_fraction, identity_positions
 from jacreg.render import Rendering
-from jacreg.schedule import CycleSummary, RegistrationResult, as_config, compute_metrics
+from jacreg.result import CycleSummary, Registration, compute_metrics
 
 SHAPE = (24, 20)
 
@@ -18,12 +19,12 @@ def truth():
     return np.stack([1.5 * np.sin(x / 6.0), 0.8 * np.cos(y / 5.0) + 0.3], axis=-1)
 
 
-def result_with_field(field: np.ndarray) -> RegistrationResult:
+def result_with_field(field: np.ndarray) -> Registration:
     """A hand-made result whose dense field is ``field`` (images and mesh at identity)."""
     rng = np.random.default_rng(0)
     image = rng.uniform(size=SHAPE)
     grid = identity_positions(SHAPE)
-    return RegistrationResult(
+    return Registration(
         config=as_config({}), reference=image, matching=image, reference_pre=image,
         matching_pre=image, original=grid, final=grid, cycle_positions=[grid],
         cycles=[CycleSummary(0, 0, "test", 0.0)], history=[],

@@ -14,12 +14,13 @@ from PIL import Image
 
 from jacreg import plots, run
 from jacreg.errors import JacregNotice, JacregWarning
+from jacreg.methods import as_config
 from jacreg.montage import MAX_WIDTH, Axis, Cell, plot_montage, table_bands
 from jacreg.nullset import decompose, sign_classes
 from jacreg.optimize import identity_positions
 from jacreg.render import Rendering
+from jacreg.result import CycleSummary, Registration
 from jacreg.run import run_experiment, write_pictures
-from jacreg.schedule import CycleSummary, RegistrationResult, as_config
 from jacreg.sizing import estimate_run, warn_if_slow
 
 from .conftest import FAST, sample_paths
@@ -31,7 +32,7 @@ PICTURES_ALL = {
 DATA_PNGS = {"warped.png", "reference.png", "matching.png"}
 
 
-def synthetic_result(n: int, pictures: str = "all") -> RegistrationResult:
+def synthetic_result(n: int, pictures: str = "all") -> Registration:
     """A plausible result of an ``n`` px run, made without registering (for picture tests)."""
     y, x = np.mgrid[0:n, 0:n] / n
     reference = 0.5 + 0.4 * np.sin(9 * x) * np.cos(7 * y)
@@ -47,7 +48,7 @@ def synthetic_result(n: int, pictures: str = "all") -> RegistrationResult:
                 "sad": 10.0 / (1 + 6 * c + i), "md": 1e-44, "mad": 0.01, "cost": 5.0 - i,
                 "mean_step": 0.1, "regions": 3, "crossings": 10, "downsample": 2 - c}
                for c in range(2) for i in range(7)]
-    return RegistrationResult(
+    return Registration(
         config=as_config({"output.pictures": pictures}),
         reference=reference, matching=matching, reference_pre=reference, matching_pre=matching,
         original=original, final=final, cycle_positions=[final],

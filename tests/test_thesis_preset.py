@@ -13,8 +13,8 @@ import pytest
 
 from jacreg.config import RunConfig, resolve
 from jacreg.jacobian import EIGHT_BIT_INFORMATION, image_gradient, node_features
+from jacreg.methods import register
 from jacreg.preprocess import perona_malik, relative_conductance
-from jacreg.schedule import register
 
 PHOTO = Path(__file__).parents[1] / "samples" / "32" / "photo_translation"
 

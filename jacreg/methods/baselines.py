@@ -7,7 +7,7 @@ pixels) in the reference frame with the project's convention
 
 i.e. ``cv2.remap(matching, gx + u_x, gy + u_y, cv2.INTER_LINEAR)`` approximates the
 reference. :func:`register_baseline` wraps that field into the same
-:class:`~jacreg.schedule.RegistrationResult` a Jacobian run returns, so ``jacreg run``
+:class:`~jacreg.result.Registration` a Jacobian run returns, so ``jacreg run``
 writes the same files (warped image, field, mesh, ``metrics.json``).
 
 Preprocessing
@@ -46,14 +46,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .config import RunConfig
-from .errors import MissingExtraError, RunError
-from .io import to_uint8
-from .jacobian import determinant_map, image_gradient
-from .nullset import count_crossings, label_regions, sign_classes
-from .optimize import identity_positions
-from .render import Rendering
-from .schedule import CycleSummary, RegistrationResult, compute_metrics
+from ..config import RunConfig
+from ..errors import MissingExtraError, RunError
+from ..io import to_uint8
+from ..jacobian import determinant_map, image_gradient
+from ..nullset import count_crossings, label_regions, sign_classes
+from ..optimize import identity_positions
+from ..render import Rendering
+from ..result import CycleSummary, Registration, compute_metrics
+from ..result import history_row as schema_row
 
 #: Settings of ``cv2.calcOpticalFlowFarneback`` (``levels`` is chosen per image size).
 FARNEBACK = {"pyr_scale": 0.5, "winsize": 15, "iterations": 5, "poly_n": 7, "poly_sigma": 1.5,
@@ -192,7 +193,7 @@ def invert_field(field: np.ndarray, iterations: int = INVERSION_ITERATIONS) -> n
     Returns
     -------
     ndarray, shape (H, W, 2), float32
-        Node positions (x, y), the ``final`` of a :class:`~jacreg.schedule.RegistrationResult`.
+        Node positions (x, y), the ``final`` of a :class:`~jacreg.result.Registration`.
     """
     field = np.ascontiguousarray(field, dtype=np.float32)
     grid = identity_positions(field.shape[:2])
@@ -209,27 +210,32 @@ def history_row(iteration: int, det: np.ndarray, mean_step: float,
     """One ``sad.csv`` row from a determinant map on the pixel grid."""
     classes = sign_classes(det, near_zero)
     abs_det = np.abs(det)
-    return {
-        "cycle": 0, "blur": 0, "iteration": iteration, "total_iteration": iteration,
-        "sad": float(abs_det.sum()), "md": float(np.median(det)), "mad": float(np.median(abs_det)),
-        "cost": float(abs_det.sum()), "mean_step": mean_step,
-        "regions": label_regions(classes)[1], "crossings": count_crossings(classes),
-        "downsample": 1,
-    }
+    return schema_row(
+        cycle=0, blur=0, iteration=iteration, total_iteration=iteration,
+        sad=float(abs_det.sum()), md=float(np.median(det)), mad=float(np.median(abs_det)),
+        cost=float(abs_det.sum()), mean_step=mean_step,
+        regions=label_regions(classes)[1], crossings=count_crossings(classes),
+        downsample=1,
+    )
 
 
-def register_baseline(
+def register_flow(
+    solver: Callable[[np.ndarray, np.ndarray], Flow],
     reference: np.ndarray,
     matching: np.ndarray,
     config: RunConfig,
     *,
     ground_truth: np.ndarray | None = None,
     started: float | None = None,
-) -> RegistrationResult:
-    """Register with the baseline named by ``config.method``.
+    callback: Callable | None = None,
+) -> Registration:
+    """Register with the optical-flow ``solver`` (one of :data:`SOLVERS`).
 
     Parameters
     ----------
+    solver : callable
+        ``solver(reference, matching) -> Flow``; ``config.method`` names it in the
+        metrics and errors.
     reference, matching : ndarray, shape (H, W), float64 on [0, 1]
         The validated raw pair (see the module notes on preprocessing).
     config : RunConfig
@@ -238,12 +244,15 @@ def register_baseline(
         Known field; adds the EPE metrics.
     started : float, optional
         ``time.perf_counter()`` at the start of the call, for ``wall_time_s``.
+    callback : callable, optional
+        Accepted for the methods' common signature; a baseline is one opaque
+        solver call and reports no progress.
 
     Returns
     -------
-    RegistrationResult
+    Registration
         With no decomposition (``decomposition_first`` is None), one
-        :class:`~jacreg.schedule.CycleSummary` (stop reason = the method's name), and a
+        :class:`~jacreg.result.CycleSummary` (stop reason = the method's name), and a
         two-row history: the determinant
         map of the pair before (iteration 0) and after (iteration 1) registration.
 
@@ -255,9 +264,7 @@ def register_baseline(
         If the solver's field holds NaN or infinite values.
     """
     started = time.perf_counter() if started is None else started
-    if config.method not in SOLVERS:
-        raise ValueError(f"not a baseline method: {config.method!r}; one of {', '.join(SOLVERS)}")
-    flow = SOLVERS[config.method](reference, matching)
+    flow = solver(reference, matching)
     if not np.isfinite(flow.field).all():
         raise RunError(f"method {config.method} returned a displacement field with NaN or "
                        "infinite values")
@@ -269,7 +276,7 @@ def register_baseline(
     det_final = determinant_map(ref_grad, image_gradient(warped))
     step = float(np.linalg.norm(final - original, axis=-1).mean())
     near_zero = config.optimize.near_zero
-    result = RegistrationResult(
+    result = Registration(
         config=config,
         reference=reference,
         matching=matching,
@@ -285,6 +292,7 @@ def register_baseline(
                             covered=np.ones(reference.shape, dtype=bool)),
         det_initial=det_initial,
         det_final=det_final,
+        warped_by_mesh=False,
     )
     result.metrics = compute_metrics(
         result,
@@ -295,3 +303,19 @@ def register_baseline(
     )
     result.metrics["optimize_time_s"] = flow.time_s
     return result
+
+
+def register_baseline(
+    reference: np.ndarray,
+    matching: np.ndarray,
+    config: RunConfig,
+    *,
+    ground_truth: np.ndarray | None = None,
+    started: float | None = None,
+    callback: Callable | None = None,
+) -> Registration:
+    """:func:`register_flow` with the solver of :data:`SOLVERS` named by ``config.method``."""
+    if config.method not in SOLVERS:
+        raise ValueError(f"not a baseline method: {config.method!r}; one of {', '.join(SOLVERS)}")
+    return register_flow(SOLVERS[config.method], reference, matching, config,
+                         ground_truth=ground_truth, started=started, callback=callback)

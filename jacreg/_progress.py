@@ -1,0 +1,52 @@
+"""The progress bar of the CLI and of ``progress=True``: tqdm on the driver's callback.
+
+The library's numerics draw nothing; they report :class:`jacreg.schedule.Event` s.
+This module turns them into one tqdm bar (a step per cycle, the iteration and SAD
+every 10 iterations), the way the driver drew it before it took a callback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+from .schedule import Callback, Event, Stage
+
+#: The bar's figures are refreshed every this many iterations (drawing costs time).
+REFRESH_EVERY = 10
+
+
+@contextlib.contextmanager
+def progress_bar(forward: Callback | None = None) -> Iterator[Callback]:
+    """A callback that draws a tqdm bar on stderr (closed on leaving), then calls ``forward``."""
+    from tqdm.auto import tqdm
+
+    bar = None
+    try:
+        def report(event: Event) -> None:
+            nonlocal bar
+            if bar is None:
+                bar = tqdm(total=event.cycles, desc="jacreg", unit="cycle", leave=False,
+                           dynamic_ncols=True)
+            _draw(bar, event)
+            if forward is not None:
+                forward(event)
+
+        yield report
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _draw(bar, event: Event) -> None:
+    """Show ``event`` on ``bar``."""
+    if event.stage is Stage.CYCLE_START:
+        size = f" at 1/{event.factor} size" if event.factor > 1 else ""
+        bar.set_description(f"cycle {event.cycle + 1}/{event.cycles} blur {event.blur}{size}")
+    elif event.stage is Stage.ITERATION_END:
+        if event.record.iteration % REFRESH_EVERY == 0:
+            bar.set_postfix(it=event.record.iteration, sad=f"{event.record.sad:.3g}",
+                            refresh=False)
+            bar.refresh()
+    else:
+        bar.update(1)

@@ -1,0 +1,107 @@
+"""The Jacobian-nullset method (METHOD sections 1-7) as a registration method.
+
+Runs the multi-scale driver :func:`jacreg.schedule.run_schedule`, carries the
+matching image by the final mesh and gathers the :class:`~jacreg.result.Registration`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..config import OptimizeConfig, RunConfig
+from ..jacobian import evaluate
+from ..optimize import identity_positions
+from ..render import render
+from ..result import CycleSummary, Registration, compute_metrics, history_row
+from ..schedule import Callback, CycleEnd, ScheduleOutcome, run_schedule
+
+
+def register_jacobian(
+    reference: np.ndarray,
+    matching: np.ndarray,
+    config: RunConfig,
+    *,
+    ground_truth: np.ndarray | None = None,
+    callback: Callback | None = None,
+) -> Registration:
+    """Register ``matching`` onto ``reference`` with the Jacobian-nullset method.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W), float64 on [0, 1]
+        The validated pair (:func:`jacreg.io.check_pair`).
+    config : RunConfig
+        The resolved config.
+    ground_truth : ndarray, shape (H, W, 2), optional
+        Known field with ``reference(x) = matching(x + u(x))``; adds EPE metrics.
+    callback : callable, optional
+        Gets the driver's progress :class:`~jacreg.schedule.Event` s.
+
+    Returns
+    -------
+    Registration
+    """
+    started = time.perf_counter()
+    outcome = run_schedule(reference, matching, config, callback=callback)
+    cycles = outcome.cycles
+    original = identity_positions(reference.shape)
+    final = cycles[-1].positions
+    # the objective's figures first, so the fields are freed before the rendering
+    sad_start, cost_start = _objective_totals(outcome, original, config.optimize)
+    sad_end, cost_end = _objective_totals(outcome, final, config.optimize)
+    outcome.fields = outcome.nodes = None
+    rendering = render(matching, final)
+    history, snapshots = _history(cycles)
+    result = Registration(
+        config=config,
+        reference=reference,
+        matching=matching,
+        reference_pre=outcome.preprocessed[0],
+        matching_pre=outcome.preprocessed[1],
+        original=original,
+        final=final,
+        cycle_positions=[c.positions for c in cycles],
+        cycles=[CycleSummary(c.blur, c.iterations, c.stop_reason, c.optimize_time_s,
+                             c.downsample)
+                for c in cycles],
+        history=history,
+        rendering=rendering,
+        det_initial=outcome.det_initial,
+        det_final=outcome.det_final,
+        decomposition_first=outcome.decomposition_first,
+        decomposition_last=outcome.decomposition_last,
+        cycle_classes=[c.classes for c in cycles],
+        cycle_crossings=[c.crossings for c in cycles],
+        snapshots=snapshots,
+    )
+    result.metrics = compute_metrics(
+        result,
+        sad=(sad_start, sad_end),
+        cost=(cost_start, cost_end),
+        ground_truth=ground_truth,
+        wall_time_s=time.perf_counter() - started,
+    )
+    return result
+
+
+def _history(cycles: list[CycleEnd]) -> tuple[list[dict], list[tuple[int, np.ndarray]]]:
+    """The ``sad.csv`` rows of every cycle, and the snapshots on the run's iteration count."""
+    history, snapshots = [], []
+    offset = 0
+    for index, cycle in enumerate(cycles):
+        for record in cycle.records:
+            history.append(history_row(
+                cycle=index, blur=cycle.blur, total_iteration=offset + record.iteration,
+                downsample=cycle.downsample, **vars(record)))
+        snapshots.extend((offset + it, pos) for it, pos in cycle.snapshots)
+        offset += cycle.iterations
+    return history, snapshots
+
+
+def _objective_totals(outcome: ScheduleOutcome, positions: np.ndarray,
+                      config: OptimizeConfig) -> tuple[float, float]:
+    """SAD and total cost of the last cycle's objective with the nodes at ``positions``."""
+    ev = evaluate(outcome.fields, outcome.nodes, positions, config)
+    return float(np.abs(ev.det).sum()), float(ev.cost.sum())

@@ -1,0 +1,234 @@
+"""The result of a registration and the ``sad.csv`` row schema, defined once.
+
+A leaf module: every method returns a :class:`Registration`, and the writers,
+pictures and sweeps read it, so it imports nothing of the methods, the driver,
+the reports or the CLI (only the numerical modules it measures with).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from ._version import __version__
+from .errors import JacregWarning
+from .metrics import endpoint_error, map_jacobian_min, mse, mutual_information, ncc
+from .optimize import fold_fraction
+from .render import FILL_VALUE, Rendering, rasterize
+
+if TYPE_CHECKING:  # types only: the config schema sits above this module
+    from .config import RunConfig
+    from .nullset import Decomposition
+
+#: The columns of ``sad.csv``, in order: one row per iteration of every cycle.
+HISTORY_COLUMNS = (
+    "cycle", "blur", "iteration", "total_iteration", "sad", "md", "mad", "cost",
+    "mean_step", "regions", "crossings", "downsample",
+)
+
+
+def history_row(**values: Any) -> dict[str, Any]:
+    """One ``sad.csv`` row, its keys exactly :data:`HISTORY_COLUMNS` (in that order).
+
+    Raises
+    ------
+    ValueError
+        If a column is missing or an unknown one is given: the schema lives here only.
+    """
+    missing = [c for c in HISTORY_COLUMNS if c not in values]
+    unknown = [k for k in values if k not in HISTORY_COLUMNS]
+    if missing or unknown:
+        raise ValueError(f"sad.csv row: missing {missing}, unknown {unknown}")
+    return {column: values[column] for column in HISTORY_COLUMNS}
+
+
+@dataclass
+class CycleSummary:
+    """One cycle of the schedule, as reported in ``metrics.json``."""
+
+    blur: int
+    iterations: int
+    stop_reason: str
+    optimize_time_s: float
+    downsample: int = 1  # factor f of the cycle's mesh (1: a node per pixel)
+
+
+@dataclass
+class Registration:
+    """Everything a run produced; the CLI's writers and the Python API share it.
+
+    Attributes
+    ----------
+    original, final : ndarray, shape (H, W, 2)
+        Node positions (x, y) before and after the run.
+    cycle_positions : list of ndarray
+        Node positions at the end of each cycle. In large runs all but the last
+        are read-only memory maps of unlinked temporary files.
+    history : list of dict
+        One row per iteration (the columns :data:`HISTORY_COLUMNS` of ``sad.csv``).
+    rendering : Rendering
+        ``warped`` image, dense ``field`` and ``covered`` mask in the reference frame.
+    metrics : dict
+        The contents of ``metrics.json``.
+    warped_by_mesh : bool
+        True when ``warped`` was rasterised from the deformed mesh (the Jacobian
+        method), False when it was resampled along ``field`` (the baselines);
+        :meth:`warp` carries other images the same way.
+    """
+
+    config: RunConfig
+    reference: np.ndarray
+    matching: np.ndarray
+    reference_pre: np.ndarray
+    matching_pre: np.ndarray
+    original: np.ndarray
+    final: np.ndarray
+    cycle_positions: list[np.ndarray]
+    cycles: list[CycleSummary]
+    history: list[dict[str, Any]]
+    rendering: Rendering
+    det_initial: np.ndarray
+    det_final: np.ndarray
+    decomposition_first: Decomposition | None = None
+    decomposition_last: Decomposition | None = None
+    cycle_classes: list[np.ndarray] = field(default_factory=list)
+    cycle_crossings: list[np.ndarray] = field(default_factory=list)
+    snapshots: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    warped_by_mesh: bool = True
+
+    @property
+    def warped(self) -> np.ndarray:
+        """The matching image carried into the reference frame by the final mesh."""
+        return self.rendering.warped
+
+    @property
+    def field(self) -> np.ndarray:
+        """Dense displacement (dx, dy) in the reference frame, for ``cv2.remap``."""
+        return self.rendering.field
+
+    def warp(self, image: np.ndarray, order: int = 1) -> np.ndarray:
+        """Carry ``image`` of the matching frame into the reference frame.
+
+        Parameters
+        ----------
+        image : ndarray, shape (H, W) or (H, W, C)
+            Any image on the matching image's pixel grid: gray, colour, labels.
+        order : {1, 0}
+            1: linear, the way :attr:`warped` was made (piecewise linear on the
+            mesh triangles for the Jacobian method, bilinear ``cv2.remap`` along
+            :attr:`field` for the baselines), so ``warp(matching)`` reproduces
+            ``warped``. 0: nearest (``cv2.remap`` along :attr:`field`), for label
+            images: the output holds only values of ``image``.
+
+        Returns
+        -------
+        ndarray, shape of ``image``
+            Float images keep their dtype; integer and bool images are rounded,
+            clipped to their type's range and cast back. For the Jacobian method
+            the pixels no deformed triangle covers are ``0`` (as in ``warped``).
+        """
+        image = np.asarray(image)
+        shape = self.rendering.covered.shape
+        if image.shape[:2] != shape or image.ndim not in (2, 3):
+            raise ValueError(f"warp() takes an image of shape {shape} or {shape + ('C',)}, "
+                             f"not {image.shape}")
+        if order not in (0, 1):
+            raise ValueError(f"warp() order must be 0 (nearest) or 1 (linear), not {order!r}")
+        planes = image.reshape(shape + (-1,)).astype(np.float64)
+        out = np.stack([self._warp_plane(planes[..., c], order)
+                        for c in range(planes.shape[-1])], axis=-1).reshape(image.shape)
+        if self.warped_by_mesh:
+            covered = self.rendering.covered
+            out[~covered] = FILL_VALUE
+        return _cast_like(out, image.dtype)
+
+    def _warp_plane(self, plane: np.ndarray, order: int) -> np.ndarray:
+        """One channel carried into the reference frame (float64)."""
+        if order == 1 and self.warped_by_mesh:
+            return rasterize(self.final, plane, plane.shape)[0]
+        h, w = plane.shape
+        grid_x = np.arange(w, dtype=np.float32)[None, :] + self.field[..., 0]
+        grid_y = np.arange(h, dtype=np.float32)[:, None] + self.field[..., 1]
+        interpolation = cv2.INTER_LINEAR if order == 1 else cv2.INTER_NEAREST
+        return cv2.remap(plane, grid_x.astype(np.float32), grid_y.astype(np.float32),
+                         interpolation=interpolation, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _cast_like(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """``values`` (float64) in ``dtype``: floats as they are, integers rounded and clipped."""
+    if np.issubdtype(dtype, np.floating):
+        return values.astype(dtype, copy=False)
+    if dtype == np.bool_:
+        return values >= 0.5
+    limits = np.iinfo(dtype)
+    return np.clip(np.rint(values), limits.min, limits.max).astype(dtype)
+
+
+#: The previous name of :class:`Registration`, kept for one release.
+RegistrationResult = Registration
+
+#: ``diverged``: the NCC after the run is below the NCC before by more than this.
+DIVERGED_NCC = 0.01
+
+
+def compute_metrics(
+    result: Registration,
+    *,
+    sad: tuple[float, float] | None,
+    cost: tuple[float, float] | None,
+    ground_truth: np.ndarray | None,
+    wall_time_s: float,
+) -> dict[str, Any]:
+    """The figures of ``metrics.json`` (see the README for each key)."""
+    ref, mat = result.reference, result.matching
+    covered = result.rendering.covered
+    warped = result.rendering.warped
+    metrics: dict[str, Any] = {
+        "method": result.config.method,
+        "mode": result.config.mode,
+        "sad_initial": sad[0] if sad else None,
+        "sad_final": sad[1] if sad else None,
+        "cost_initial": cost[0] if cost else None,
+        "cost_final": cost[1] if cost else None,
+        "ncc_before": ncc(ref, mat, covered),
+        "ncc_after": ncc(ref, warped, covered),
+        "mse_before": mse(ref, mat, covered),
+        "mse_after": mse(ref, warped, covered),
+        "mi_before": mutual_information(ref[covered], mat[covered]),
+        "mi_after": mutual_information(ref[covered], warped[covered]),
+        "coverage": float(covered.mean()),
+        "fold_fraction": fold_fraction(result.final),
+        "jacobian_min": map_jacobian_min(result.rendering.field),
+        "mean_displacement_px": float(
+            np.linalg.norm(result.final - result.original, axis=-1).mean()
+        ),
+        "iterations": int(sum(c.iterations for c in result.cycles)),
+        "cycles": [vars(c) for c in result.cycles],
+        "wall_time_s": wall_time_s,
+        "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
+        "jacreg_version": __version__,
+    }
+    metrics["diverged"] = bool(metrics["ncc_after"] < metrics["ncc_before"] - DIVERGED_NCC)
+    if metrics["diverged"]:
+        warnings.warn(
+            "the registration made the images less similar than not moving (NCC "
+            f"{metrics['ncc_before']:.2f} -> {metrics['ncc_after']:.2f}); the result is "
+            "probably not usable: compare the settings with the defaults (jacreg validate)"
+            + ("; the thesis preset can do this by design"
+               if result.config.preset == "thesis" else ""),
+            JacregWarning, stacklevel=4)
+    if ground_truth is not None:
+        truth = np.asarray(ground_truth, dtype=np.float64)
+        epe = endpoint_error(result.rendering.field, truth)
+        epe_identity = endpoint_error(np.zeros_like(truth), truth)
+        metrics.update(
+            epe_mean=epe,
+            epe_identity=epe_identity,
+            epe_ratio=epe / epe_identity if epe_identity > 0 else None,
+        )
+    return metrics
