@@ -477,7 +477,7 @@ def _probe_child(folder: Path, overrides: str) -> None:
     ``ru_maxrss`` is not used there: Linux carries the parent's high-water mark
     over ``fork`` + ``exec``. Elsewhere ``ru_maxrss`` before and after is the fallback.
     """
-    from jacreg import baselines, render, run  # noqa: F401 - everything register may import
+    from jacreg import methods, render, run  # noqa: F401 - everything register may import
 
     ref = np.load(folder / "reference.npy")
     mat = np.load(folder / "matching.npy")

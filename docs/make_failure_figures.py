@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 import jacreg  # noqa: E402
 from jacreg.io import read_image  # noqa: E402
 from jacreg.jacobian import determinant_map, edge_normalize, image_gradient  # noqa: E402
-from jacreg.plots import draw_mesh, grid_lines_every  # noqa: E402
+from jacreg.report.mesh import draw_mesh, grid_lines_every  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 IMG = ROOT / "docs" / "img"

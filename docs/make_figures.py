@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 
 import jacreg  # noqa: E402
 from jacreg.io import read_image  # noqa: E402
-from jacreg.plots import draw_mesh, grid_lines_every  # noqa: E402
+from jacreg.report.mesh import draw_mesh, grid_lines_every  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAIR = ROOT / "samples" / "64" / "phantom_rot10"

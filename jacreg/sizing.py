@@ -14,7 +14,7 @@ about 280 ns per node-iteration in global mode; local-non-rigid took 6.5 s,
 430 ns (local-rigid is taken the same). The peak memory of a default run is
 from ``benchmarks/results.md``: 270 bytes per node at 1024 px, above the
 process's baseline; the pictures are bounded to display size and stay below
-that (:mod:`jacreg.plots`). So the figures are good to a factor of about 2;
+that (:mod:`jacreg.report`). So the figures are good to a factor of about 2;
 a cycle that runs to ``stop.max_iterations`` is the upper bound given too.
 """
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from jacreg.csp import (
+from jacreg.io import read_image
+from jacreg.render import mesh_triangles
+from jacreg.report.csp import (
     TRIANGLE_AREA,
     continuous_scatterplot,
     critical_curves,
@@ -13,8 +15,6 @@ from jacreg.csp import (
     plot_csp,
     vertex_determinant,
 )
-from jacreg.io import read_image
-from jacreg.render import mesh_triangles
 
 from .conftest import SAMPLES
 

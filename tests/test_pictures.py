@@ -12,15 +12,18 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jacreg import plots, run
 from jacreg.errors import JacregNotice, JacregWarning
 from jacreg.methods import as_config
-from jacreg.montage import MAX_WIDTH, Axis, Cell, plot_montage, table_bands
 from jacreg.nullset import decompose, sign_classes
 from jacreg.optimize import identity_positions
 from jacreg.render import Rendering
+from jacreg.report import curves, images, mesh
+from jacreg.report import field as field_pictures
+from jacreg.report import folder as folder_writer
+from jacreg.report.folder import write_pictures
+from jacreg.report.montage import MAX_WIDTH, Axis, Cell, plot_montage, table_bands
 from jacreg.result import CycleSummary, Registration
-from jacreg.run import run_experiment, write_pictures
+from jacreg.run import run_experiment
 from jacreg.sizing import estimate_run, warn_if_slow
 
 from .conftest import FAST, sample_paths
@@ -71,20 +74,20 @@ def png_size(path) -> tuple[int, int]:
 
 
 def test_display_scale_enlarges_small_and_bounds_large_images():
-    assert plots.display_scale((32, 32)) == 8.0  # 256 px shown
-    assert plots.display_scale((200, 100)) == 2.0
-    assert plots.display_scale((512, 512)) == 1.0
-    assert plots.display_scale((4096, 2048)) * 4096 == pytest.approx(plots.DISPLAY_MAX)
+    assert images.display_scale((32, 32)) == 8.0  # 256 px shown
+    assert images.display_scale((200, 100)) == 2.0
+    assert images.display_scale((512, 512)) == 1.0
+    assert images.display_scale((4096, 2048)) * 4096 == pytest.approx(images.DISPLAY_MAX)
     image = np.arange(16.0).reshape(4, 4)
-    big = plots.display_image(image, 3.0)
+    big = images.display_image(image, 3.0)
     assert big.shape == (12, 12) and np.array_equal(big[::3, ::3], image)  # nearest blocks
-    small = plots.display_image(np.kron(np.eye(2), np.ones((4, 4))), 0.25)
+    small = images.display_image(np.kron(np.eye(2), np.ones((4, 4))), 0.25)
     assert np.allclose(small, np.eye(2))  # area means of the blocks
 
 
 def test_mesh_lines_are_subsampled_but_keep_their_ends():
     positions = identity_positions((2000, 3000))
-    rows, cols = plots.mesh_lines(positions, stride=100, points=512)
+    rows, cols = mesh.mesh_lines(positions, stride=100, points=512)
     assert rows.shape[0] == 20 and cols.shape[0] == 30
     assert rows.shape[1] <= 520 and cols.shape[1] <= 520
     assert rows[0, -1, 0] == 2999 and cols[0, -1, 1] == 1999
@@ -92,7 +95,7 @@ def test_mesh_lines_are_subsampled_but_keep_their_ends():
 
 def test_node_raster_tiles_an_undeformed_enlarged_mesh():
     classes = np.array([[0, 1], [2, 0]])
-    raster = plots.node_raster(identity_positions((2, 2)), classes, (2, 2), 4.0, fill=-1)
+    raster = mesh.node_raster(identity_positions((2, 2)), classes, (2, 2), 4.0, fill=-1)
     assert raster.shape == (8, 8) and (raster >= 0).all()
     assert raster[0, 0] == 0 and raster[0, 7] == 1 and raster[7, 0] == 2
 
@@ -103,9 +106,9 @@ def test_node_raster_tiles_an_undeformed_enlarged_mesh():
 def test_shared_vmax_covers_both_differences():
     before = np.linspace(0, 0.8, 1000)
     after = np.linspace(0, 0.2, 1000)
-    vmax = plots.shared_vmax(before, after)
+    vmax = images.shared_vmax(before, after)
     assert vmax == pytest.approx(np.percentile(before, 99.5))
-    assert plots.shared_vmax(np.zeros(10), np.zeros(10)) == pytest.approx(1 / 255)
+    assert images.shared_vmax(np.zeros(10), np.zeros(10)) == pytest.approx(1 / 255)
 
 
 def test_difference_pictures_are_drawn_on_one_scale(tmp_path, monkeypatch):
@@ -114,7 +117,7 @@ def test_difference_pictures_are_drawn_on_one_scale(tmp_path, monkeypatch):
     def record(path, difference, vmax, title, covered=None):
         drawn[path.name] = vmax
 
-    monkeypatch.setattr(run, "plot_difference", record)
+    monkeypatch.setattr(folder_writer, "plot_difference", record)
     write_pictures(tmp_path, synthetic_result(48, "basic"))
     assert set(drawn) == {"difference_before.png", "difference.png"}
     assert drawn["difference_before.png"] == drawn["difference.png"] > 1 / 255
@@ -125,11 +128,11 @@ def test_difference_pictures_are_drawn_on_one_scale(tmp_path, monkeypatch):
 
 def test_field_colour_of_a_translation_is_uniform():
     field = np.broadcast_to(np.array([1.0, 1.0], np.float32), (16, 16, 2))
-    hsv, vmax = plots.field_hsv(field)
+    hsv, vmax = field_pictures.field_hsv(field)
     assert vmax == pytest.approx(np.sqrt(2))
     assert np.allclose(hsv[..., 0], 1 / 8)  # down-right in image coordinates: 45 degrees
     assert np.allclose(hsv[..., 2], 1.0)
-    left, _ = plots.field_hsv(np.broadcast_to(np.array([-1.0, 0.0]), (4, 4, 2)))
+    left, _ = field_pictures.field_hsv(np.broadcast_to(np.array([-1.0, 0.0]), (4, 4, 2)))
     assert np.allclose(left[..., 0], 0.5)
 
 
@@ -137,7 +140,7 @@ def test_map_jacobian_of_an_affine_map_is_its_determinant():
     y, x = np.mgrid[0:40, 0:30].astype(np.float64)
     a = np.array([[0.2, -0.3], [0.1, 0.4]])  # u = A (x, y)
     field = np.stack([a[0, 0] * x + a[0, 1] * y, a[1, 0] * x + a[1, 1] * y], axis=-1)
-    det = plots.map_jacobian(field, band=7)  # bands must give the whole array's numbers
+    det = field_pictures.map_jacobian(field, band=7)  # bands must give the whole array's numbers
     assert np.allclose(det, np.linalg.det(np.eye(2) + a), atol=1e-5)
 
 
@@ -145,9 +148,9 @@ def test_a_fold_is_marked_even_when_the_picture_is_averaged_down():
     n = 2048
     field = np.zeros((n, n, 2), np.float32)
     field[1000, 1000:1003, 0] = [0.0, -3.0, -6.0]  # x -> x - 3 per pixel: folds
-    det = plots.map_jacobian(field)
+    det = field_pictures.map_jacobian(field)
     assert (det <= 0).sum() >= 1
-    folds = plots.fold_display(det)
+    folds = field_pictures.fold_display(det)
     assert folds.shape == (1024, 1024) and folds[500, 500:502].any() and folds.sum() <= 4
 
 
@@ -155,18 +158,18 @@ def test_a_fold_is_marked_even_when_the_picture_is_averaged_down():
 
 
 def test_curve_values_drop_float_residue_and_labels_do_not_overlap():
-    assert np.array_equal(plots._clean([1e-44, 0.5, -2e-40]), [0.0, 0.5, 0.0])
+    assert np.array_equal(curves._clean([1e-44, 0.5, -2e-40]), [0.0, 0.5, 0.0])
     starts = [0, 1, 2, 50]
-    rows = plots.label_rows(starts, ["b=64"] * 4, (0, 100))
+    rows = curves.label_rows(starts, ["b=64"] * 4, (0, 100))
     assert rows[:3] == [0, 1, 2] and rows[3] == 0
-    assert plots.label_rows([0, 0, 0, 0], ["b=1"] * 4, (0, 100))[3] is None
+    assert curves.label_rows([0, 0, 0, 0], ["b=1"] * 4, (0, 100))[3] is None
 
 
 def test_snapshot_frames_have_cycle_titles_no_boundary_duplicate_and_the_end():
     pos = np.zeros((2, 2, 2))
     # cycle 0: 20 iterations, snapshots every 10 (its end is 20); cycle 1 starts at 20 again
     snaps = [(0, pos), (10, pos), (20, pos), (20, pos + 1), (30, pos)]
-    frames = plots.snapshot_frames(snaps, [(4, 20), (0, 15)], final=pos + 2)
+    frames = mesh.snapshot_frames(snaps, [(4, 20), (0, 15)], final=pos + 2)
     titles = [t for t, _ in frames]
     assert titles == ["cycle 0, blur 4, iteration 0", "cycle 0, blur 4, iteration 10",
                       "cycle 0, blur 4, iteration 20", "cycle 1, blur 0, iteration 10",
@@ -189,7 +192,7 @@ def test_a_failing_picture_is_skipped_and_the_numbers_are_written(write_config, 
     def no_memory(*args, **kwargs):
         raise MemoryError("picture too big")
 
-    monkeypatch.setattr(run, "plot_field", no_memory)
+    monkeypatch.setattr(folder_writer, "plot_field", no_memory)
     with pytest.warns(JacregWarning, match="field.png skipped: MemoryError"):
         folder, _ = run_experiment(_fast_config(write_config), tmp_path / "out", progress=False)
     names = {p.name for p in folder.iterdir()}
@@ -207,7 +210,7 @@ def test_pictures_none_and_basic(write_config, tmp_path):
     assert json.loads((folder / "metrics.json").read_text())["pictures_skipped"] == []
     folder, _ = run_experiment(_fast_config(write_config, "basic"), tmp_path / "basic",
                                progress=False)
-    assert {p.name for p in folder.glob("*.png")} == DATA_PNGS | set(run.BASIC_PICTURES)
+    assert {p.name for p in folder.glob("*.png")} == DATA_PNGS | set(folder_writer.BASIC_PICTURES)
 
 
 def test_all_pictures_of_a_small_run_are_enlarged(tmp_path):
@@ -263,7 +266,7 @@ def test_estimate_grows_with_the_pixels_and_warns_once_for_a_large_pair():
 
 
 def test_importing_jacreg_leaves_the_pyplot_backend_alone():
-    code = ("import sys, jacreg, jacreg.run, jacreg.montage, jacreg.csp, jacreg.sweep; "
-            "print('matplotlib.pyplot' in sys.modules)")
+    code = ("import sys, jacreg, jacreg.run, jacreg.report.montage, jacreg.report.csp, "
+            "jacreg.sweep; print('matplotlib.pyplot' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

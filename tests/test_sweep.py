@@ -15,7 +15,8 @@ from click.testing import CliRunner
 from jacreg import sweep
 from jacreg.cli import main
 from jacreg.errors import ConfigError, MissingExtraError, OutputExistsError
-from jacreg.montage import Axis, Cell, plot_montage
+from jacreg.report.montage import Axis, Cell, plot_montage
+from jacreg.sweep import execution as _execution  # noqa: F401 - patched as sweep.execution
 
 PAIR = Path(__file__).parents[1] / "samples" / "32" / "phantom_rot05"
 #: Small settings so that one run on 32x32 takes a fraction of a second.
@@ -105,7 +106,7 @@ def test_stale_run_is_rerun(serial, tmp_path, monkeypatch):
         calls.append(Path(folder).name)
         return {"status": "failed", "error": "stub"}
 
-    monkeypatch.setattr(sweep, "run_point", fake)
+    monkeypatch.setattr(sweep.execution, "run_point", fake)
     result = sweep.run_sweep(config, copy_out, jobs=1, progress=False)
     assert calls == [IDS[0]] and result.reused == IDS[1:]
 
@@ -157,7 +158,7 @@ def test_interrupt_keeps_finished_runs(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(config, folder)
 
-    monkeypatch.setattr(sweep, "run_point", interrupted)
+    monkeypatch.setattr(sweep.execution, "run_point", interrupted)
     with pytest.raises(KeyboardInterrupt):
         sweep.run_sweep(config, out, jobs=1, progress=False)
     rows = read_summary(out)
@@ -165,7 +166,7 @@ def test_interrupt_keeps_finished_runs(tmp_path, monkeypatch):
     assert sorted(p.name for p in out.iterdir() if p.name.startswith("step")) == ["step-0.5"]
     assert not list(out.glob(".*partial*"))
     calls = []
-    monkeypatch.setattr(sweep, "run_point", lambda c, f: calls.append(Path(f).name) or {
+    monkeypatch.setattr(sweep.execution, "run_point", lambda c, f: calls.append(Path(f).name) or {
         "status": "failed", "error": "stub"})
     result = sweep.run_sweep(config, out, jobs=1, progress=False)
     assert result.reused == ["step-0.5"] and calls == ["step-0.25", "step-0.125"]
@@ -237,7 +238,7 @@ def test_run_ids_are_short_safe_and_unique():
                               "mode"]) == ["blur.apply_to", "perona_malik.apply_to", "mode"]
     ids = sweep.run_ids(["mode"], [["a b"], ["a/b"], ["A"], ["a"], ["x" * 300], [[32, 0]]])
     assert len({i.casefold() for i in ids}) == len(ids)
-    assert all(len(i) <= sweep.MAX_ID + 10 and "/" not in i and " " not in i for i in ids)
+    assert all(len(i) <= sweep.spec.MAX_ID + 10 and "/" not in i and " " not in i for i in ids)
     assert ids[-1] == "mode-32,0"
     assert ids[0].startswith("mode-a~b-h") and ids[2].startswith("mode-A-h")
 

@@ -390,7 +390,8 @@ _NUMBERS = st.one_of(
                 unique_by=lambda item: item[0]))
 def test_any_number_in_any_key_gives_a_result_or_one_line(write_config, monkeypatch, changes):
     # the pictures are not under test here and would take most of the time
-    monkeypatch.setattr("jacreg.run.write_pictures", lambda folder, result, *args, **kwargs: [])
+    monkeypatch.setattr("jacreg.report.folder.write_pictures",
+                        lambda folder, result, *args, **kwargs: [])
     config = write_config({**sample_paths("elastic"), "preprocess": {"blur": {"count": 2}},
                            "multiscale": {"enabled": False}, "stop": {"max_iterations": 3}})
     overrides = [arg for key, value in changes for arg in ("--set", f"{key}={_yaml_number(value)}")]

@@ -22,7 +22,8 @@ import numpy as np
 from matplotlib.patches import Polygon, Rectangle
 from matplotlib.transforms import Affine2D
 
-from .plots import draw_mesh, grid_lines_every, new_figure
+from .images import new_figure
+from .mesh import draw_mesh, grid_lines_every
 
 CELL = 0.95  # in: side of one picture
 GAP = 0.06  # in: space between cells

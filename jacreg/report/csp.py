@@ -33,8 +33,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .jacobian import determinant_map, image_gradient
-from .render import mesh_triangles, triangle_batches
+from ..jacobian import determinant_map, image_gradient
+from ..render import mesh_triangles, triangle_batches
 
 #: Spatial area of one mesh triangle (half a pixel cell).
 TRIANGLE_AREA = 0.5
@@ -367,7 +367,7 @@ def plot_csp(
     from matplotlib.collections import LineCollection
     from matplotlib.colors import LogNorm
 
-    from . import plots
+    from .images import SIGN_CMAP, new_figure, save_figure
 
     ref, mat = _check_pair(reference, matching)
     density, extent = continuous_scatterplot(ref, mat, bins=bins)
@@ -376,7 +376,7 @@ def plot_csp(
     h, w = ref.shape
     width = 0.9 if max(h, w) <= 64 else 0.6
 
-    fig = plots.new_figure((12.6, 8.4))
+    fig = new_figure((12.6, 8.4))
     axes = fig.subplots(2, 3)
     (ax_r, ax_m, ax_c), (ax_fr, ax_fm, ax_d) = axes
     images = [(ax_r, ref, "(a) reference"), (ax_m, mat, "(b) matching")]
@@ -386,7 +386,7 @@ def plot_csp(
         ax.imshow(image, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
         ax.set_title(title, fontsize=9)
     classes = np.sign(det)
-    ax_d.imshow(classes, cmap=plots.SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
+    ax_d.imshow(classes, cmap=SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
     ax_d.set_title("(f) Jacobian sign: negative red, zero green, positive blue", fontsize=9)
     for ax, colour in ((ax_fr, line_color), (ax_fm, line_color), (ax_d, "#ffdd00")):
         ax.add_collection(LineCollection(curves.spatial, colors=colour, linewidths=width))
@@ -411,4 +411,4 @@ def plot_csp(
                    fontsize=9)
     fig.suptitle("continuous scatterplot of the pair and the image of the nullset d = 0",
                  fontsize=10)
-    plots._save(fig, Path(path))
+    save_figure(fig, Path(path))
