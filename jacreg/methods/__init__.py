@@ -97,6 +97,92 @@ def register(
         return method(reference, matching, config, ground_truth=ground_truth, callback=report)
 
 
+#: The keyword arguments of :func:`flow` and the config keys they set.
+FLOW_KEYS = {
+    "mode": "mode",
+    "blur_count": "preprocess.blur.count",
+    "multiscale": "multiscale.enabled",
+    "step": "optimize.step",
+    "regularization_weight": "optimize.regularization.weight",
+    "patience": "stop.patience",
+    "max_iterations": "stop.max_iterations",
+}
+
+
+def flow(
+    reference: np.ndarray,
+    matching: np.ndarray,
+    *,
+    mode: str | None = None,
+    blur_count: int | None = None,
+    multiscale: bool | None = None,
+    step: float | None = None,
+    regularization_weight: float | None = None,
+    patience: int | None = None,
+    max_iterations: int | None = None,
+    **settings: Any,
+) -> np.ndarray:
+    """Displacement field that carries ``matching`` onto ``reference`` (arrays in, array out).
+
+    In the style of ``skimage.registration.optical_flow_tvl1``: the images
+    positional, every setting keyword-only. A setting left at ``None`` takes
+    the config default (or the preset's value, with ``preset="thesis"``).
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W)
+        Gray images R and M, scaled to [0, 1] by type or data range.
+    mode : {"global", "local-rigid", "local-non-rigid"}, optional
+        Coupling of the nodes (config ``mode``; default ``global``).
+    blur_count : int, optional
+        Passes b of the 3x3 Gaussian (``preprocess.blur.count``; default 64).
+    multiscale : bool, optional
+        Coarse-to-fine cycles over decreasing blur counts (``multiscale.enabled``; default True).
+    step : float, optional
+        RK4 step length h in pixels (``optimize.step``; default 0.5).
+    regularization_weight : float, optional
+        lambda, the weight of the neighbour term (``optimize.regularization.weight``; default 2).
+    patience : int, optional
+        SAD rises tolerated per cycle before it stops (``stop.patience``; default 10).
+    max_iterations : int, optional
+        Iterations per cycle (``stop.max_iterations``; default 500).
+    **settings
+        Any other config key, its dots written as double underscores:
+        ``preset="thesis"``, ``method="opencv-dis"``, ``multiscale__step=2``,
+        ``optimize__adaptive_step=True``.
+
+    Returns
+    -------
+    ndarray, shape (H, W, 2), float32
+        The displacement ``u`` in the reference frame, last axis ``(dx, dy)``
+        (columns, rows), with ``reference(x) ~ matching(x + u(x))``; so
+        ``cv2.remap(matching, gx + u[..., 0], gy + u[..., 1], cv2.INTER_LINEAR)``
+        approximates ``reference``. scikit-image's flows are ``(2, rows, cols)``
+        with ``(drow, dcol)`` first: ``np.moveaxis(u, -1, 0)[::-1]`` gives that layout.
+
+    Examples
+    --------
+    >>> import numpy as np, jacreg
+    >>> y, x = np.mgrid[0:32, 0:32]
+    >>> ref = np.exp(-((x - 15) ** 2 + (y - 16) ** 2) / 40.0)
+    >>> mat = np.exp(-((x - 16) ** 2 + (y - 16) ** 2) / 40.0)   # moved 1 px right
+    >>> u = jacreg.flow(ref, mat, blur_count=4, max_iterations=60)
+    >>> u.shape, u.dtype
+    ((32, 32, 2), dtype('float32'))
+    >>> bool(u[12:20, 12:20, 0].mean() > 0.5)   # dx: look 1 px to the right in matching
+    True
+    >>> np.moveaxis(u, -1, 0)[::-1].shape        # scikit-image's (2, rows, cols) layout
+    (2, 32, 32)
+    """
+    named = {"mode": mode, "blur_count": blur_count, "multiscale": multiscale, "step": step,
+             "regularization_weight": regularization_weight, "patience": patience,
+             "max_iterations": max_iterations}
+    dotted = {key.replace("__", "."): value for key, value in settings.items()}
+    dotted.update({FLOW_KEYS[name]: value for name, value in named.items() if value is not None})
+    dotted["output.snapshots"] = 0  # only the field is wanted: keep no mesh snapshots
+    return register(reference, matching, as_config(dotted)).field
+
+
 def as_config(overrides: dict[str, Any] | None) -> RunConfig:
     """A :class:`RunConfig` from nested and/or dotted overrides of the defaults."""
     if isinstance(overrides, (str, os.PathLike)):
