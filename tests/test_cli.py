@@ -50,6 +50,7 @@ def test_run_writes_every_output(runner, write_config, tmp_path):
     assert resolved["preprocess"]["blur"]["count"] == 4
 
 
+@pytest.mark.slow
 def test_field_in_nodes_reproduces_warped(runner, write_config, tmp_path):
     out = tmp_path / "out"
     runner.invoke(main, ["run", str(_config(write_config)), "-o", str(out), "-q"])
@@ -63,6 +64,7 @@ def test_field_in_nodes_reproduces_warped(runner, write_config, tmp_path):
     assert np.abs(remapped - warped)[covered].mean() < 8.0  # gray levels, interpolation only
 
 
+@pytest.mark.slow
 def test_existing_folder_is_refused_without_force(runner, write_config, tmp_path):
     out = tmp_path / "out"
     cfg = str(_config(write_config))
@@ -74,6 +76,7 @@ def test_existing_folder_is_refused_without_force(runner, write_config, tmp_path
     assert forced.exit_code == 0
 
 
+@pytest.mark.slow
 def test_rerun_from_the_output_folder_alone(runner, write_config, tmp_path):
     out = tmp_path / "out"
     runner.invoke(main, ["run", str(_config(write_config)), "-o", str(out), "-q"])
@@ -120,6 +123,7 @@ def test_validate_prints_the_resolved_config(runner, write_config):
     assert resolved["stop"]["patience"] == 10
 
 
+@pytest.mark.slow
 def test_snapshots_write_a_strip_and_a_gif(runner, write_config, tmp_path):
     out = tmp_path / "out"
     cfg = _config(write_config, output={"snapshots": 10})

@@ -60,9 +60,13 @@ def test_adaptive_step_shrinks_reversing_nodes():
 
 GROUND_TRUTH = sorted(p.parent for p in SAMPLES.glob("*/*/field.npy")
                       if p.parts[-3] in {"32", "64", "128"})
+#: The 128 px pairs take about 1.5 s each: part of make test, not of make test-fast.
+GROUND_TRUTH_MARKED = [pytest.param(f, marks=pytest.mark.slow) if f.parts[-2] == "128" else f
+                       for f in GROUND_TRUTH]
 
 
-@pytest.mark.parametrize("folder", GROUND_TRUTH, ids=lambda p: f"{p.parts[-2]}-{p.parts[-1]}")
+@pytest.mark.parametrize("folder", GROUND_TRUTH_MARKED,
+                         ids=lambda p: f"{p.parts[-2]}-{p.parts[-1]}")
 def test_defaults_beat_the_identity_without_folds(folder):
     reference = read_image(folder / "reference.png")
     matching = read_image(folder / "matching.png")

@@ -187,6 +187,7 @@ def _fast_config(write_config, pictures: str | None = None):
     return write_config(data)
 
 
+@pytest.mark.slow
 def test_a_failing_picture_is_skipped_and_the_numbers_are_written(write_config, tmp_path,
                                                                   monkeypatch):
     def no_memory(*args, **kwargs):
@@ -213,6 +214,7 @@ def test_pictures_none_and_basic(write_config, tmp_path):
     assert {p.name for p in folder.glob("*.png")} == DATA_PNGS | set(folder_writer.BASIC_PICTURES)
 
 
+@pytest.mark.slow
 def test_all_pictures_of_a_small_run_are_enlarged(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no picture may be skipped

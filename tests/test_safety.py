@@ -138,6 +138,7 @@ def test_output_folder_naming_a_file_is_never_deleted(runner, tmp_path):
     assert _hidden(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_sweep_force_only_into_its_own_folder(runner, tmp_path):
     config = str(_write(tmp_path / "s.yaml", {**sample_paths("phantom_rot05"), **FAST,
                                               "sweep": {"optimize.step": [0.25]}}))
@@ -225,6 +226,7 @@ def test_sigterm_during_parallel_sweep_leaves_no_process(tmp_path):
     assert _hidden(out) == [".jacreg"] and _hidden(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_stale_staging_of_dead_processes_is_removed(runner, tmp_path):
     config = str(_run_config(tmp_path / "c.yaml"))
     host, dead = outputs._host(), _dead_pid()
@@ -274,6 +276,7 @@ def test_read_only_folder_is_exit_2(runner, tmp_path, monkeypatch):
     assert _hidden(tmp_path) == []
 
 
+@pytest.mark.slow
 def test_failed_swap_keeps_the_old_folder(runner, tmp_path, monkeypatch):
     config = str(_run_config(tmp_path / "c.yaml"))
     assert runner.invoke(main, ["run", config, "-o", "out", "-q"]).exit_code == 0
@@ -296,6 +299,7 @@ def test_failed_swap_keeps_the_old_folder(runner, tmp_path, monkeypatch):
 # item 9: a sweep with a failed grid point exits 1
 
 
+@pytest.mark.slow
 def test_sweep_with_a_failed_point_exits_1_even_quiet(runner, tmp_path):
     config = str(_write(tmp_path / "s.yaml", {**sample_paths("phantom_rot05"), **FAST,
                                               "sweep": {"optimize.step": [0.25, -1.0]}}))

@@ -111,6 +111,7 @@ def test_stale_run_is_rerun(serial, tmp_path, monkeypatch):
     assert calls == [IDS[0]] and result.reused == IDS[1:]
 
 
+@pytest.mark.slow
 def test_parallel_matches_serial(serial, tmp_path):
     config, out, _ = serial
     result = sweep.run_sweep(config, tmp_path / "par", jobs=2, progress=False)
@@ -118,6 +119,7 @@ def test_parallel_matches_serial(serial, tmp_path):
     assert read_summary(tmp_path / "par") == read_summary(out)
 
 
+@pytest.mark.slow
 def test_dask_cluster_matches_serial(serial, tmp_path):
     distributed = pytest.importorskip("distributed")
     config, out, _ = serial
@@ -131,6 +133,7 @@ def test_dask_cluster_matches_serial(serial, tmp_path):
     assert read_summary(tmp_path / "dask") == read_summary(out)
 
 
+@pytest.mark.slow
 def test_invalid_value_fails_alone(tmp_path):
     config = write_config(tmp_path / "config", {"optimize.step": [0.5, -1]})
     out = tmp_path / "out"
@@ -148,6 +151,7 @@ def test_invalid_value_fails_alone(tmp_path):
     assert again.reused == [good] and again.failed == [bad]
 
 
+@pytest.mark.slow
 def test_interrupt_keeps_finished_runs(tmp_path, monkeypatch):
     config = write_config(tmp_path / "config", {"optimize.step": [0.5, 0.25, 0.125]})
     out = tmp_path / "out"

@@ -187,6 +187,7 @@ def test_a_run_worse_than_not_moving_warns_and_says_diverged(smooth_pair):
     assert result.metrics["ncc_after"] < result.metrics["ncc_before"] - 0.01
 
 
+@pytest.mark.slow
 def test_the_cli_shows_divergence_as_one_warning_line(runner, write_config, tmp_path):
     path = write_config({**sample_paths("elastic"), **FAST,
                          "optimize": {"regularization": {"weight": 1e6}}})
@@ -315,6 +316,7 @@ def test_gray_alpha_and_palette_files_are_named_as_such(tmp_path):
         read_image(tmp_path / "p.png", "reference")
 
 
+@pytest.mark.slow
 def test_the_cli_shows_a_notice_as_one_note_line(runner, write_config, tmp_path):
     from PIL import Image
 
