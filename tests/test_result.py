@@ -118,3 +118,55 @@ def test_result_and_baselines_do_not_import_the_driver_or_the_methods():
                                  "jacreg.report", "jacreg.cli", "jacreg.config"))}
     assert "jacreg.schedule" not in _imports(PACKAGE / "methods" / "baselines.py")
     assert not {n for n in _imports(PACKAGE / "schedule.py") if n.startswith("jacreg.methods")}
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Module -> the jacreg modules it imports anywhere (lazy imports included)."""
+    graph = {}
+    for path in PACKAGE.rglob("*.py"):
+        name = "jacreg." + ".".join(path.relative_to(PACKAGE).with_suffix("").parts)
+        name = name.removesuffix(".__init__")
+        package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+        edges = set()
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for stmt in tree.body:
+            if isinstance(stmt, ast.If) and "TYPE_CHECKING" in ast.unparse(stmt.test):
+                continue
+            for node in ast.walk(stmt):
+                if isinstance(node, ast.ImportFrom) and node.level:
+                    base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                    target = f"{base}.{node.module}" if node.module else base
+                    # "from . import x" names a submodule when x is one
+                    for alias in node.names if not node.module else []:
+                        if (PACKAGE.parent / (target + "." + alias.name).replace(".", "/")
+                                ).with_suffix(".py").exists():
+                            edges.add(f"{target}.{alias.name}")
+                    edges.add(target)
+        graph[name] = edges - {name}
+    return graph
+
+
+def test_no_import_circle_in_jacreg():
+    graph = _import_graph()
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = 1
+        for target in sorted(graph.get(module, ())):
+            if state.get(target) == 1:
+                raise AssertionError("import circle: " + " -> ".join(path + [target]))
+            if target not in state:
+                visit(target, path + [target])
+        state[module] = 2
+
+    # the package itself re-exports its parts (and is imported before any of them)
+    for module in sorted(m for m in graph if m != "jacreg"):
+        if module not in state:
+            visit(module, [module])
+
+
+def test_progress_bar_draws_and_forwards_the_events(smooth_pair, capsys):
+    events = []
+    jacreg.register(*smooth_pair, FAST, progress=True, callback=events.append)
+    assert events and events[-1].stage is Stage.CYCLE_END
+    assert capsys.readouterr().out == ""  # the bar goes to stderr, the library prints nothing
