@@ -204,6 +204,10 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
 
     result = run_sweep(config, output, jobs=jobs, scheduler=scheduler, force=force,
                        progress=not quiet)
+    if not quiet:
+        click.echo(f"{result.folder}: {len(result.rows)} runs ({len(result.ran)} run now, "
+                   f"{len(result.reused)} reused, {len(result.failed)} failed); summary.csv, "
+                   "montage.png", err=True)
     if result.failed:  # said even with -q: a sweep is not done while a point has failed
         _fail(f"{len(result.failed)} of {len(result.rows)} grid points failed; "
               f"see {result.folder / 'summary.csv'}", 1)

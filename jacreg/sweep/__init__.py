@@ -244,7 +244,7 @@ def run_sweep(
         Rerun every grid point, also into a jacreg folder of another sweep (never into one
         holding anything a sweep does not write).
     progress : bool
-        A progress bar over runs and a closing line on stderr.
+        A progress bar over runs on stderr (the CLI adds the closing line).
 
     Returns
     -------
@@ -276,9 +276,6 @@ def run_sweep(
     finally:
         if client is not None:
             client.close()
-    if progress:
-        print(f"{folder}: {len(points)} runs ({len(result.ran)} run now, {len(result.reused)} "
-              f"reused, {len(result.failed)} failed); summary.csv, montage.png", file=sys.stderr)
     return result
 
 
