@@ -1,14 +1,16 @@
-"""The progress bar of the CLI and of ``progress=True``: tqdm on the driver's callback.
+"""The progress bars of the CLI and of ``progress=True``: tqdm on the library's callbacks.
 
-The library's numerics draw nothing; they report :class:`jacreg.schedule.Event` s.
-This module turns them into one tqdm bar (a step per cycle, the iteration and SAD
-every 10 iterations), the way the driver drew it before it took a callback.
+The library draws nothing; the driver reports :class:`jacreg.schedule.Event` s and
+a sweep :class:`jacreg.sweep.SweepProgress`. This module turns them into tqdm bars
+on stderr: a step per cycle with the iteration and SAD every 10 iterations, and a
+step per grid point with the count of failures.
 """
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import sys
+from collections.abc import Callable, Iterator
 
 from .schedule import Callback, Event, Stage
 
@@ -50,3 +52,27 @@ def _draw(bar, event: Event) -> None:
             bar.refresh()
     else:
         bar.update(1)
+
+
+@contextlib.contextmanager
+def sweep_bar(forward: Callable | None = None) -> Iterator[Callable]:
+    """A callback drawing a sweep's bar over grid points (closed on leaving), then ``forward``."""
+    from tqdm import tqdm
+
+    bar = None
+    try:
+        def report(progress) -> None:
+            nonlocal bar
+            if bar is None:
+                bar = tqdm(total=progress.total, initial=progress.done, desc="sweep", unit="run",
+                           file=sys.stderr, dynamic_ncols=True)
+            else:
+                bar.set_postfix(failed=progress.failed, refresh=False)
+                bar.update(progress.done - bar.n)
+            if forward is not None:
+                forward(progress)
+
+        yield report
+    finally:
+        if bar is not None:
+            bar.close()

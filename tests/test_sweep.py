@@ -289,3 +289,14 @@ def test_montage_two_level_header(tmp_path):
     plot_montage(path, rows, columns, {(0, 0): Cell("failed")},
                  side=[("reference", image, "caption")], title="t")
     assert path.stat().st_size > 0
+
+
+def test_callback_counts_every_grid_point_and_the_failures(tmp_path, monkeypatch, capsys):
+    config = write_config(tmp_path / "config", {"optimize.step": [0.5, 0.25, 0.125]})
+    monkeypatch.setattr(sweep.execution, "run_point",
+                        lambda config, folder: {"status": "failed", "error": "stub"})
+    reports = []
+    sweep.run_sweep(config, tmp_path / "out", jobs=1, progress=False, callback=reports.append)
+    assert [(r.done, r.total, r.failed) for r in reports] == [(0, 3, 0), (1, 3, 1), (2, 3, 2),
+                                                              (3, 3, 3)]
+    assert capsys.readouterr().out == ""  # the library prints nothing

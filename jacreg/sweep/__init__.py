@@ -79,8 +79,8 @@ from here and may still complete.
 
 from __future__ import annotations
 
-import sys
-from collections.abc import Iterator, Sequence
+import contextlib
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,6 +111,7 @@ from .summary import (
 __all__ = [
     "GridPoint",
     "Sweep",
+    "SweepProgress",
     "SweepResult",
     "connect",
     "grid_points",
@@ -192,16 +193,26 @@ def _plan(sweep: Sweep, points: Sequence[GridPoint], folder: Path, force: bool):
     return tasks, outcomes, configs
 
 
-def _progress_bar(enabled: bool, total: int, initial: int):
-    from tqdm import tqdm
+@dataclass(frozen=True)
+class SweepProgress:
+    """What :func:`run_sweep` reports to its callback: at the start and after each run.
 
-    return tqdm(total=total, initial=initial, desc="sweep", unit="run", file=sys.stderr,
-                disable=not enabled, dynamic_ncols=True)
+    Attributes
+    ----------
+    done, total : int
+        Grid points finished (reused ones included) and in the whole sweep.
+    failed : int
+        Grid points that failed so far.
+    """
+
+    done: int
+    total: int
+    failed: int
 
 
 def _execute(folder: Path, sweep: Sweep, points: Sequence[GridPoint], tasks: Sequence[_Task],
-             outcomes: dict[str, dict[str, Any]], runner: Iterator, bar) -> None:
-    """Collect the runner's outcomes, updating the summary and the bar after each run."""
+             outcomes: dict[str, dict[str, Any]], runner: Iterator, report) -> None:
+    """Collect the runner's outcomes, updating the summary and reporting after each run."""
     failed = sum(o["status"] == "failed" for o in outcomes.values())
     try:
         for task, outcome in runner:
@@ -209,8 +220,7 @@ def _execute(folder: Path, sweep: Sweep, points: Sequence[GridPoint], tasks: Seq
             _record_error(folder, task.point.run_id, outcome)
             failed += outcome["status"] == "failed"
             write_summary(folder, sweep, summary_rows(sweep, points, outcomes))
-            bar.set_postfix(failed=failed, refresh=False)
-            bar.update(1)
+            report(failed)
     except BaseException:
         runner.close()
         _remove_partials(folder, points)
@@ -226,6 +236,7 @@ def run_sweep(
     scheduler: str | None = None,
     force: bool = False,
     progress: bool = True,
+    callback: Callable[[SweepProgress], None] | None = None,
 ) -> SweepResult:
     """Run every grid point of a sweep config and write the sweep's output folder.
 
@@ -244,7 +255,10 @@ def run_sweep(
         Rerun every grid point, also into a jacreg folder of another sweep (never into one
         holding anything a sweep does not write).
     progress : bool
-        A progress bar over runs on stderr (the CLI adds the closing line).
+        A progress bar over runs on stderr (the CLI adds the closing line), drawn by
+        :mod:`jacreg._progress` on the callback.
+    callback : callable, optional
+        Called with a :class:`SweepProgress` once the plan is made and after each run.
 
     Returns
     -------
@@ -271,7 +285,7 @@ def run_sweep(
         with reported_os_errors(folder):
             folder.parent.mkdir(parents=True, exist_ok=True)
             with folder_lock(folder):
-                result = _sweep_locked(sweep, points, folder, inputs, force, progress,
+                result = _sweep_locked(sweep, points, folder, inputs, force, progress, callback,
                                        lambda tasks: _runner(tasks, jobs, client))
     finally:
         if client is not None:
@@ -280,7 +294,7 @@ def run_sweep(
 
 
 def _sweep_locked(sweep: Sweep, points: Sequence[GridPoint], folder: Path,
-                  inputs: Sequence[str | Path], force: bool, progress: bool,
+                  inputs: Sequence[str | Path], force: bool, progress: bool, callback,
                   runner) -> SweepResult:
     """:func:`run_sweep` once the folder is locked: prepare, run the tasks, summarise."""
     prepare_folder(folder, sweep, force, inputs=inputs)
@@ -291,8 +305,23 @@ def _sweep_locked(sweep: Sweep, points: Sequence[GridPoint], folder: Path,
         if outcomes[point.run_id]["status"] != "pending":
             _record_error(absolute, point.run_id, outcomes[point.run_id])
     write_summary(folder, sweep, summary_rows(sweep, points, outcomes))
-    with _progress_bar(progress, len(points), len(points) - len(tasks)) as bar:
-        _execute(absolute, sweep, points, tasks, outcomes, runner(tasks), bar)
+    with contextlib.ExitStack() as stack:
+        if progress:
+            from .._progress import sweep_bar
+
+            callback = stack.enter_context(sweep_bar(callback))
+        done = len(points) - len(tasks)
+        failed = sum(o["status"] == "failed" for o in outcomes.values())
+        if callback is not None:
+            callback(SweepProgress(done, len(points), failed))
+
+        def report(failed_now: int) -> None:
+            nonlocal done
+            done += 1
+            if callback is not None:
+                callback(SweepProgress(done, len(points), failed_now))
+
+        _execute(absolute, sweep, points, tasks, outcomes, runner(tasks), report)
     rows = summary_rows(sweep, points, outcomes)
     write_summary(folder, sweep, rows)
     write_montages(folder, sweep, points, rows, configs)
