@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 
 import jacreg
-from jacreg.schedule import as_config
+from jacreg.methods import as_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "samples"
@@ -478,7 +478,8 @@ def _probe_child(folder: Path, overrides: str) -> None:
     ``ru_maxrss`` is not used there: Linux carries the parent's high-water mark
     over ``fork`` + ``exec``. Elsewhere ``ru_maxrss`` before and after is the fallback.
     """
-    from jacreg import baselines, render, run  # noqa: F401 - everything register may import
+    from jacreg import methods, run  # noqa: F401 - everything register may import
+    from jacreg.core import mesh  # noqa: F401
 
     ref = np.load(folder / "reference.npy")
     mat = np.load(folder / "matching.npy")

@@ -15,7 +15,7 @@ import jacreg  # noqa: E402
 from jacreg.core.objectives import determinant_map
 from jacreg.core.sampling import edge_normalize, image_gradient
 from jacreg.io import read_image  # noqa: E402
-from jacreg.plots import draw_mesh, grid_lines_every  # noqa: E402
+from jacreg.report.mesh import draw_mesh, grid_lines_every  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 IMG = ROOT / "docs" / "img"

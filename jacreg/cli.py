@@ -19,7 +19,7 @@ from pathlib import Path
 
 import click
 
-from . import __version__
+from ._version import __version__
 from .config import dump_yaml, load_config, load_yaml, resolve
 from .errors import JacregError, JacregNotice, JacregWarning, UsageError
 from .io import check_input_files
@@ -210,6 +210,10 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
 
     result = run_sweep(config, output, jobs=jobs, scheduler=scheduler, force=force,
                        progress=not quiet)
+    if not quiet:
+        click.echo(f"{result.folder}: {len(result.rows)} runs ({len(result.ran)} run now, "
+                   f"{len(result.reused)} reused, {len(result.failed)} failed); summary.csv, "
+                   "montage.png", err=True)
     if result.failed:  # said even with -q: a sweep is not done while a point has failed
         _fail(f"{len(result.failed)} of {len(result.rows)} grid points failed; "
               f"see {result.folder / 'summary.csv'}", 1)

@@ -1,7 +1,7 @@
 """Rough time and memory of a run before it starts, and one warning when it is long.
 
 The estimate counts node-iterations: for every cycle of the blur schedule the
-nodes of its mesh (downsampled cycles have fewer, :mod:`jacreg.levels`) times
+nodes of its mesh (downsampled cycles have fewer, :mod:`jacreg.core.pyramid`) times
 the iterations it is expected to run, and multiplies by a measured cost per
 node-iteration.
 
@@ -14,7 +14,7 @@ about 280 ns per node-iteration in global mode; local-non-rigid took 6.5 s,
 430 ns (local-rigid is taken the same). The peak memory of a default run is
 from ``benchmarks/results.md``: 270 bytes per node at 1024 px, above the
 process's baseline; the pictures are bounded to display size and stay below
-that (:mod:`jacreg.plots`). So the figures are good to a factor of about 2;
+that (:mod:`jacreg.report`). So the figures are good to a factor of about 2;
 a cycle that runs to ``stop.max_iterations`` is the upper bound given too.
 """
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from jacreg.core.mesh import mesh_triangles
-from jacreg.csp import (
+from jacreg.io import read_image
+from jacreg.report.csp import (
     TRIANGLE_AREA,
     continuous_scatterplot,
     critical_curves,
@@ -14,7 +15,6 @@ from jacreg.csp import (
     plot_csp,
     vertex_determinant,
 )
-from jacreg.io import read_image
 
 from .conftest import SAMPLES
 

@@ -1,4 +1,4 @@
-"""Downsampled cycles (``multiscale.downsample``, :mod:`jacreg.levels`)."""
+"""Downsampled cycles (``multiscale.downsample``, :mod:`jacreg.core.pyramid`)."""
 
 import cv2
 import numpy as np

@@ -15,7 +15,8 @@ from click.testing import CliRunner
 from jacreg import sweep
 from jacreg.cli import main
 from jacreg.errors import ConfigError, MissingExtraError, OutputExistsError
-from jacreg.montage import Axis, Cell, plot_montage
+from jacreg.report.montage import Axis, Cell, plot_montage
+from jacreg.sweep import execution as _execution  # noqa: F401 - patched as sweep.execution
 
 PAIR = Path(__file__).parents[1] / "samples" / "32" / "phantom_rot05"
 #: Small settings so that one run on 32x32 takes a fraction of a second.
@@ -105,11 +106,12 @@ def test_stale_run_is_rerun(serial, tmp_path, monkeypatch):
         calls.append(Path(folder).name)
         return {"status": "failed", "error": "stub"}
 
-    monkeypatch.setattr(sweep, "run_point", fake)
+    monkeypatch.setattr(sweep.execution, "run_point", fake)
     result = sweep.run_sweep(config, copy_out, jobs=1, progress=False)
     assert calls == [IDS[0]] and result.reused == IDS[1:]
 
 
+@pytest.mark.slow
 def test_parallel_matches_serial(serial, tmp_path):
     config, out, _ = serial
     result = sweep.run_sweep(config, tmp_path / "par", jobs=2, progress=False)
@@ -117,6 +119,7 @@ def test_parallel_matches_serial(serial, tmp_path):
     assert read_summary(tmp_path / "par") == read_summary(out)
 
 
+@pytest.mark.slow
 def test_dask_cluster_matches_serial(serial, tmp_path):
     distributed = pytest.importorskip("distributed")
     config, out, _ = serial
@@ -130,6 +133,7 @@ def test_dask_cluster_matches_serial(serial, tmp_path):
     assert read_summary(tmp_path / "dask") == read_summary(out)
 
 
+@pytest.mark.slow
 def test_invalid_value_fails_alone(tmp_path):
     config = write_config(tmp_path / "config", {"optimize.step": [0.5, -1]})
     out = tmp_path / "out"
@@ -147,6 +151,7 @@ def test_invalid_value_fails_alone(tmp_path):
     assert again.reused == [good] and again.failed == [bad]
 
 
+@pytest.mark.slow
 def test_interrupt_keeps_finished_runs(tmp_path, monkeypatch):
     config = write_config(tmp_path / "config", {"optimize.step": [0.5, 0.25, 0.125]})
     out = tmp_path / "out"
@@ -157,7 +162,7 @@ def test_interrupt_keeps_finished_runs(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(config, folder)
 
-    monkeypatch.setattr(sweep, "run_point", interrupted)
+    monkeypatch.setattr(sweep.execution, "run_point", interrupted)
     with pytest.raises(KeyboardInterrupt):
         sweep.run_sweep(config, out, jobs=1, progress=False)
     rows = read_summary(out)
@@ -165,7 +170,7 @@ def test_interrupt_keeps_finished_runs(tmp_path, monkeypatch):
     assert sorted(p.name for p in out.iterdir() if p.name.startswith("step")) == ["step-0.5"]
     assert not list(out.glob(".*partial*"))
     calls = []
-    monkeypatch.setattr(sweep, "run_point", lambda c, f: calls.append(Path(f).name) or {
+    monkeypatch.setattr(sweep.execution, "run_point", lambda c, f: calls.append(Path(f).name) or {
         "status": "failed", "error": "stub"})
     result = sweep.run_sweep(config, out, jobs=1, progress=False)
     assert result.reused == ["step-0.5"] and calls == ["step-0.25", "step-0.125"]
@@ -237,7 +242,7 @@ def test_run_ids_are_short_safe_and_unique():
                               "mode"]) == ["blur.apply_to", "perona_malik.apply_to", "mode"]
     ids = sweep.run_ids(["mode"], [["a b"], ["a/b"], ["A"], ["a"], ["x" * 300], [[32, 0]]])
     assert len({i.casefold() for i in ids}) == len(ids)
-    assert all(len(i) <= sweep.MAX_ID + 10 and "/" not in i and " " not in i for i in ids)
+    assert all(len(i) <= sweep.spec.MAX_ID + 10 and "/" not in i and " " not in i for i in ids)
     assert ids[-1] == "mode-32,0"
     assert ids[0].startswith("mode-a~b-h") and ids[2].startswith("mode-A-h")
 
@@ -284,3 +289,14 @@ def test_montage_two_level_header(tmp_path):
     plot_montage(path, rows, columns, {(0, 0): Cell("failed")},
                  side=[("reference", image, "caption")], title="t")
     assert path.stat().st_size > 0
+
+
+def test_callback_counts_every_grid_point_and_the_failures(tmp_path, monkeypatch, capsys):
+    config = write_config(tmp_path / "config", {"optimize.step": [0.5, 0.25, 0.125]})
+    monkeypatch.setattr(sweep.execution, "run_point",
+                        lambda config, folder: {"status": "failed", "error": "stub"})
+    reports = []
+    sweep.run_sweep(config, tmp_path / "out", jobs=1, progress=False, callback=reports.append)
+    assert [(r.done, r.total, r.failed) for r in reports] == [(0, 3, 0), (1, 3, 1), (2, 3, 2),
+                                                              (3, 3, 3)]
+    assert capsys.readouterr().out == ""  # the library prints nothing

@@ -15,7 +15,7 @@ from jacreg.config import RunConfig, resolve
 from jacreg.core.objectives import EIGHT_BIT_INFORMATION, node_features
 from jacreg.core.preprocess import perona_malik, relative_conductance
 from jacreg.core.sampling import image_gradient
-from jacreg.schedule import register
+from jacreg.methods import register
 
 PHOTO = Path(__file__).parents[1] / "samples" / "32" / "photo_translation"
 

@@ -7,7 +7,7 @@ area under ``phi``: where ``phi`` is linear with Jacobian determinant ``d``,
 a spatial area element ``dA`` lands on a data-domain element of area
 ``|d| dA``, so the density there is ``1 / |d|``. The map is made piecewise
 linear on the mesh's triangulation (two triangles per pixel cell, the split of
-:func:`jacreg.render.mesh_triangles`); each data-domain triangle is splatted
+:func:`jacreg.core.mesh.mesh_triangles`); each data-domain triangle is splatted
 uniformly with total mass equal to its spatial area.
 
 Where the determinant vanishes the density is infinite: the image of the
@@ -17,7 +17,7 @@ the registration optimises) is taken as a third coordinate of
 ``phi = (R, M, d)`` and every triangle is intersected with the plane
 ``d = 0``; the resulting segments are the critical curves in the data domain
 and, back-projected, the feature lines in the spatial domain, which enclose
-the same-sign regions the registration decouples (:mod:`jacreg.nullset`).
+the same-sign regions the registration decouples (:mod:`jacreg.core.nullset`).
 
 References
 ----------
@@ -33,9 +33,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .core.mesh import mesh_triangles, triangle_batches
-from .core.objectives import determinant_map
-from .core.sampling import image_gradient
+from ..core.mesh import mesh_triangles, triangle_batches
+from ..core.objectives import determinant_map
+from ..core.sampling import image_gradient
 
 #: Spatial area of one mesh triangle (half a pixel cell).
 TRIANGLE_AREA = 0.5
@@ -178,7 +178,7 @@ def _splat(
     """Add ``weight[t]`` to every bin whose centre lies in triangle ``t`` (in place).
 
     Candidates are generated for all triangles of a batch at once with the
-    repeat/arange trick of :func:`jacreg.render.rasterize`, but per bin row
+    repeat/arange trick of :func:`jacreg.core.mesh.rasterize`, but per bin row
     (scanline) rather than per bounding box: each row's candidate columns are
     the span between the row's crossings with the triangle's edges, widened by
     a hair, so that slivers cost no more than their area. The inside test is
@@ -368,7 +368,7 @@ def plot_csp(
     from matplotlib.collections import LineCollection
     from matplotlib.colors import LogNorm
 
-    from . import plots
+    from .images import SIGN_CMAP, new_figure, save_figure
 
     ref, mat = _check_pair(reference, matching)
     density, extent = continuous_scatterplot(ref, mat, bins=bins)
@@ -377,7 +377,7 @@ def plot_csp(
     h, w = ref.shape
     width = 0.9 if max(h, w) <= 64 else 0.6
 
-    fig = plots.new_figure((12.6, 8.4))
+    fig = new_figure((12.6, 8.4))
     axes = fig.subplots(2, 3)
     (ax_r, ax_m, ax_c), (ax_fr, ax_fm, ax_d) = axes
     images = [(ax_r, ref, "(a) reference"), (ax_m, mat, "(b) matching")]
@@ -387,7 +387,7 @@ def plot_csp(
         ax.imshow(image, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
         ax.set_title(title, fontsize=9)
     classes = np.sign(det)
-    ax_d.imshow(classes, cmap=plots.SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
+    ax_d.imshow(classes, cmap=SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
     ax_d.set_title("(f) Jacobian sign: negative red, zero green, positive blue", fontsize=9)
     for ax, colour in ((ax_fr, line_color), (ax_fm, line_color), (ax_d, "#ffdd00")):
         ax.add_collection(LineCollection(curves.spatial, colors=colour, linewidths=width))
@@ -412,4 +412,4 @@ def plot_csp(
                    fontsize=9)
     fig.suptitle("continuous scatterplot of the pair and the image of the nullset d = 0",
                  fontsize=10)
-    plots._save(fig, Path(path))
+    save_figure(fig, Path(path))

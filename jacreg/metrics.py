@@ -1,3 +1,0 @@
-"""Old path jacreg.metrics, re-exporting jacreg.core; only for merging issue 12, then deleted."""
-
-from .core.metrics import *  # noqa: F403
