@@ -171,6 +171,9 @@ class OutputConfig(_Section):
     pictures: Literal["all", "basic", "none"] = Field(
         "all", description="Pictures drawn: all, basic or none (see the output folder list)."
     )
+    report: bool = Field(
+        True, description="Write report.html (a page of the pictures and numbers) last."
+    )
 
 
 class RunConfig(_Section):

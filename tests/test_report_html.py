@@ -342,3 +342,10 @@ def test_browser_sorts_the_index_on_a_click(browser, sweep_folder, tmp_path):
     assert browser.evaluate(values) == ["6", "3", "-1"]
     browser.screenshot(tmp_path / "index.png")
     assert (tmp_path / "index.png").stat().st_size > 1000
+
+
+def test_output_report_key_defaults_to_true():
+    from jacreg.config import RunConfig
+
+    assert RunConfig().output.report is True
+    assert RunConfig.model_validate({"output": {"report": False}}).output.report is False
