@@ -32,7 +32,9 @@ table.summary th{cursor:pointer;white-space:nowrap;background:#f3f3f3}
 table.summary th[aria-sort=ascending]::after{content:" \\25B2"}
 table.summary th[aria-sort=descending]::after{content:" \\25BC"}
 tr.failed td{background:#fde8e8}
-td.error{color:#b00020}
+.scroll{overflow-x:auto;max-width:100%}
+table.summary td{white-space:nowrap}table.summary td.error{white-space:normal;min-width:20em}
+td.error,span.error{color:#b00020}
 """
 
 # Sort the table on a click of a column head: numbers as numbers (empty cells last), text as
@@ -115,6 +117,14 @@ def _row_html(folder: Path, row: Mapping[str, Any], columns: Sequence[str],
     return f"<tr{css}>" + "".join(cells) + "</tr>"
 
 
+def _failures(rows: Sequence[Mapping[str, Any]]) -> str:
+    """The failed runs with their errors, listed where they are seen without scrolling."""
+    items = "".join(f'<li>{html.escape(str(row.get("run_id", "")))}: <span class="error">'
+                    f'{html.escape(str(row.get("error", "")))}</span></li>'
+                    for row in rows if str(row.get("status", "")) == "failed")
+    return f"<p>Failed:</p><ul>{items}</ul>\n" if items else ""
+
+
 def index_html(folder: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str], *,
                run_link: Callable[[Path, Mapping[str, Any]], str | None] = default_run_link,
                title: str | None = None) -> str:
@@ -122,9 +132,10 @@ def index_html(folder: Path, rows: Sequence[Mapping[str, Any]], columns: Sequenc
     head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
     body = "".join(_row_html(folder, row, columns, run_link) for row in rows)
     failed = sum(str(row.get("status", "")) == "failed" for row in rows)
-    table = (f'<table class="summary"><thead><tr>{head}</tr></thead><tbody>{body}</tbody>'
-             "</table>\n<p>Click a column head to sort by it (again to reverse); "
-             "failed runs are shaded, their error in the last column.</p>\n")
+    table = (f'<div class="scroll"><table class="summary"><thead><tr>{head}</tr></thead>'
+             f"<tbody>{body}</tbody></table></div>\n<p>Click a column head to sort by it "
+             "(again to reverse); failed runs are shaded, their error in the last column.</p>\n"
+             + _failures(rows))
     montages = "".join(figure_html(display_picture(folder, name), caption, wide=True)
                        for name, caption in MONTAGES.items())
     intro = f"<p>{len(rows)} runs, {failed} failed.</p>\n"

@@ -368,23 +368,24 @@ _VIRIDIS = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98],
                      [253, 231, 37]], dtype=np.float64)
 
 
-def write_epe_map(folder: Path, config: dict[str, Any]) -> tuple[str | None, str]:
+def write_epe_map(folder: Path, config: dict[str, Any]) -> tuple[str | None, str, float]:
     """Draw the end-point error |field − ground truth| into ``epe.png``.
 
-    Returns ``(file name or None, caption or the reason it was skipped)``. The colour scale
-    runs from 0 to the largest error; the rectangle marks the 10% border ``epe_mean`` leaves out.
+    Returns ``(file name or None, caption or the reason it was skipped, largest error px)``.
+    The colour scale runs from 0 to the largest error; the rectangle marks the 10% border
+    ``epe_mean`` leaves out.
     """
     truth_path = config.get("ground_truth")
     if not truth_path:
-        return None, "no ground truth in config.yaml"
+        return None, "no ground truth in config.yaml", 0.0
     try:
         field = np.load(folder / "nodes.npz")["field"]
         truth = np.load(Path(truth_path), allow_pickle=False)
     except (OSError, KeyError, ValueError) as error:
-        return None, f"end-point error map skipped: {type(error).__name__}: {error}"
+        return None, f"end-point error map skipped: {type(error).__name__}: {error}", 0.0
     if truth.shape != field.shape:
         return None, (f"end-point error map skipped: ground truth of shape {truth.shape}, "
-                      f"field of shape {field.shape}")
+                      f"field of shape {field.shape}"), 0.0
     error = np.hypot(*np.moveaxis(field.astype(np.float64) - truth, -1, 0))
     top = float(np.nanmax(error)) if np.isfinite(error).any() else 0.0
     picture = _colour(error / (top or 1.0))
@@ -395,7 +396,8 @@ def write_epe_map(folder: Path, config: dict[str, Any]) -> tuple[str | None, str
     y1, x1 = picture.shape[0] - 1 - y0, picture.shape[1] - 1 - x0
     cv2.rectangle(picture, (int(x0), int(y0)), (int(x1), int(y1)), (255, 255, 255), 1)
     _write_png_atomic(folder / "epe.png", picture)
-    return "epe.png", f"end-point error, 0 to {top:.3g} px; white box: the area epe_mean averages"
+    caption = f"end-point error, 0 to {top:.3g} px; white box: the area epe_mean averages"
+    return "epe.png", caption, top
 
 
 def _colour(values: np.ndarray) -> np.ndarray:
@@ -510,8 +512,8 @@ def _is_image(name: str) -> bool:
 # the page
 
 
-def run_report_html(folder: Path) -> str:
-    """The page's HTML for ``folder``; writes the computed pictures it shows."""
+def run_report_html(folder: Path, name: str | None = None) -> str:
+    """The page's HTML for ``folder`` (titled by ``name``); writes the pictures it computes."""
     metrics = _read_json(folder / "metrics.json")
     config_text = _read_text(folder / "config.yaml")
     try:
@@ -530,8 +532,10 @@ def run_report_html(folder: Path) -> str:
         ("Outline", figure_html(display_picture(folder, outline) if outline else None,
                             "edges of the reference (amber) over the warped image")),
         ("Mesh, field and map Jacobian",
-         _figures(folder, ["warped.png", "grid.png", "field.png", "map_jacobian.png"])),
-        ("Cost curves", _figures(folder, ["sad.png"]) + _cost_curve(folder)),
+         _figures(folder, ["grid.png", "field.png", "map_jacobian.png"])),
+        # the inline curve stands in for sad.png where the run drew no pictures
+        ("Cost curves", _figures(folder, ["sad.png"]) if (folder / "sad.png").is_file()
+         else _cost_curve(folder)),
         ("Metrics", _metrics_table(metrics)),
         ("Cycles and stop reasons", _cycles_table(metrics.get("cycles"))),
     ]
@@ -544,7 +548,7 @@ def run_report_html(folder: Path) -> str:
         ("Versions and timings", _versions(metrics, log)),
         ("run.log", _pre(log, "run.log is missing.")),
     ]
-    title = f"jacreg run {folder.resolve().name}"
+    title = f"jacreg run {name or folder.resolve().name}"
     return page_html(title, _summary_line(metrics), sections)
 
 
@@ -557,11 +561,11 @@ def _inputs_paragraph(config: dict[str, Any]) -> str:
 
 
 def _epe_section(folder: Path, config: dict[str, Any]) -> str:
-    name, caption = write_epe_map(folder, config)
+    name, caption, top = write_epe_map(folder, config)
     if name is None:
         return f'<p class="note">{html.escape(caption)}</p>\n'
     return (figure_html(display_picture(folder, name), caption)
-            + '<p>0 px <span class="legend"></span> largest error</p>\n')
+            + f'<p>0 px <span class="legend"></span> {top:.3g} px</p>\n')
 
 
 def _summary_line(metrics: dict[str, Any]) -> str:
@@ -584,13 +588,16 @@ def page_html(title: str, intro: str, sections: Sequence[tuple[str, str]]) -> st
             f"<script>{_SCRIPT}</script></body></html>\n")
 
 
-def write_run_report(run_folder: str | Path) -> Path:
+def write_run_report(run_folder: str | Path, *, name: str | None = None) -> Path:
     """Write ``report.html`` (and the pictures it computes) into a run folder.
 
     Parameters
     ----------
     run_folder : path
         A folder ``jacreg run`` wrote; whatever it lacks is left out of the page.
+    name : str, optional
+        The run's name in the title; default the folder's name (pass the output's name when
+        writing into a staging folder).
 
     Returns
     -------
@@ -607,18 +614,18 @@ def write_run_report(run_folder: str | Path) -> Path:
     folder = Path(run_folder)
     check_may_write(folder, sorted(REPORT_NAMES), ("run",))
     page = folder / "report.html"
-    write_text_atomic(page, run_report_html(folder))
+    write_text_atomic(page, run_report_html(folder, name))
     return page
 
 
-def try_write_run_report(run_folder: str | Path) -> str | None:
+def try_write_run_report(run_folder: str | Path, *, name: str | None = None) -> str | None:
     """:func:`write_run_report`, returning a one-line error instead of raising (``None``: ok).
 
     For the end of a run: the numbers are written already and a page that fails must not fail
     the run; the caller logs the line and warns.
     """
     try:
-        write_run_report(run_folder)
+        write_run_report(run_folder, name=name)
     except Exception as error:  # noqa: BLE001 - any failure of the page is reported, not raised
         return f"report.html skipped: {type(error).__name__}: {error}"
     return None

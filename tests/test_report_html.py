@@ -169,9 +169,13 @@ def test_report_leaves_out_what_the_folder_lacks(tmp_path):
     cv2.imwrite(str(folder / "reference.png"), image)
     cv2.imwrite(str(folder / "warped.png"), image)
     (folder / "metrics.json").write_text('{"epe_mean": 1.0}', encoding="utf-8")
+    (folder / "sad.csv").write_text("cycle,sad\n0,4.0\n0,3.0\n1,2.5\n", encoding="utf-8")
     checker = _check_page(write_run_report(folder))
     assert set(checker.images) == {"reference.png", "warped.png", "outline.png"}
-    assert "no ground truth in config.yaml" in (folder / "report.html").read_text("utf-8")
+    text = (folder / "report.html").read_text("utf-8")
+    assert "no ground truth in config.yaml" in text
+    # without sad.png the inline curve of sad.csv: 3 points, top 4 and bottom 2.5
+    assert text.count("<polyline") == 1 and "4 (top) to 2.5 (bottom)" in text
 
 
 def test_large_pictures_get_a_display_copy(tmp_path):
