@@ -336,7 +336,8 @@ def write_outline(folder: Path) -> str | None:
     """Draw the reference's edges over the warped image into ``outline.png``.
 
     The edges are Canny's on the reference enlarged (bilinear, so edges of a small image
-    become smooth lines instead of pixel steps) and slightly blurred, with the thresholds
+    become smooth lines instead of pixel steps) and blurred (sigma 1 px, more and with lines
+    3 px wide in pictures of 640 px and longer), with the thresholds
     taken from the median gradient magnitude so any contrast gives edges; the warped image is
     enlarged by the same factor with square pixels. Returns the file name, or ``None`` when
     ``reference.png`` or ``warped.png`` is missing or of other sizes.
@@ -346,8 +347,14 @@ def write_outline(folder: Path) -> str | None:
     if reference is None or warped is None or reference.shape != warped.shape:
         return None
     scale = _display_scale(*reference.shape)
-    smooth = cv2.GaussianBlur(_resized(reference, scale, cv2.INTER_LINEAR), (0, 0), 1.0)
-    edges = cv2.Canny(smooth, *_canny_thresholds(smooth)) > 0
+    enlarged = _resized(reference, scale, cv2.INTER_LINEAR)
+    longest = max(enlarged.shape)
+    # smoothing and line width grow with the picture, so a 1024 px outline reads like a 256 px one
+    smooth = cv2.GaussianBlur(enlarged, (0, 0), max(1.0, longest / 384))
+    edges = cv2.Canny(smooth, *_canny_thresholds(smooth))
+    if longest >= 640:
+        edges = cv2.dilate(edges, np.ones((3, 3), np.uint8))
+    edges = edges > 0
     picture = cv2.cvtColor(_resized(warped, scale, cv2.INTER_NEAREST), cv2.COLOR_GRAY2BGR)
     picture[edges] = (0, 215, 255)  # amber (BGR): visible on black, grey and white alike
     _write_png_atomic(folder / "outline.png", picture)
@@ -355,11 +362,11 @@ def write_outline(folder: Path) -> str | None:
 
 
 def _canny_thresholds(image: np.ndarray) -> tuple[float, float]:
-    """Hysteresis thresholds from the gradient magnitude's distribution (high = 80th pct.)."""
+    """Hysteresis thresholds from the gradient magnitude's distribution (high = 90th pct.)."""
     gx = cv2.Sobel(image, cv2.CV_32F, 1, 0)
     gy = cv2.Sobel(image, cv2.CV_32F, 0, 1)
     magnitude = np.hypot(gx, gy)
-    high = float(np.percentile(magnitude, 80)) or 1.0
+    high = float(np.percentile(magnitude, 90)) or 1.0
     return 0.5 * high, high
 
 
