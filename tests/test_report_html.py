@@ -353,3 +353,17 @@ def test_output_report_key_defaults_to_true():
 
     assert RunConfig().output.report is True
     assert RunConfig.model_validate({"output": {"report": False}}).output.report is False
+
+
+@pytest.mark.xfail(strict=True, reason="issue 17 merge: outputs.RUN_NAMES and SWEEP_FILES do not "
+                   "list the pages yet, so --force refuses a folder holding them; remove this "
+                   "mark once they do")
+def test_force_may_replace_folders_holding_the_pages():
+    from jacreg import outputs
+    from jacreg.html_index import INDEX_NAMES
+    from jacreg.html_report import REPORT_NAMES
+
+    assert REPORT_NAMES <= outputs.RUN_NAMES
+    assert all(name in outputs.SWEEP_FILES
+               or any(p.fullmatch(name) for p in outputs.SWEEP_FILE_PATTERNS)
+               for name in INDEX_NAMES)
