@@ -45,9 +45,14 @@ RUN_NAMES = frozenset({
     "warped.png", "reference.png", "matching.png", "difference.png", "difference_before.png",
     "checkerboard.png", "grid.png", "sad.png", "jacobian.png", "map_jacobian.png",
     "regions.png", "csp.png", "field.png", "snapshots.png", "snapshots.gif",
+    # the run's page (jacreg.report.run_page.REPORT_NAMES; a test keeps the two in step)
+    "report.html", "outline.png", "epe.png",
 })
+
+#: Display-size copies the run page writes of large pictures (``NAME_display.png``).
+RUN_NAME_PATTERNS = (re.compile(r"[a-z_]+_display\.png"),)
 #: Files ``jacreg sweep`` writes at the top of a sweep folder (besides run folders, errors/).
-SWEEP_FILES = frozenset({STAMP, "sweep.yaml", "summary.csv"})
+SWEEP_FILES = frozenset({STAMP, "sweep.yaml", "summary.csv", "index.html"})
 SWEEP_FILE_PATTERNS = (re.compile(r"montage.*\.png"),
                        re.compile(r"\.(sweep\.yaml|summary\.csv|jacreg)\.\d+\.tmp"))
 #: Hidden entries jacreg makes next to an output folder: staging folders and lock files.
@@ -152,7 +157,9 @@ def foreign_entry(folder: Path, kind: str) -> str | None:
     """The first entry (sorted) of ``folder`` that jacreg does not write into a ``kind`` folder."""
     for entry in sorted(folder.iterdir()):
         if kind == "run":
-            mine = entry.name in RUN_NAMES and entry.is_file() and not entry.is_symlink()
+            named = entry.name in RUN_NAMES or any(p.fullmatch(entry.name)
+                                                   for p in RUN_NAME_PATTERNS)
+            mine = named and entry.is_file() and not entry.is_symlink()
         else:
             mine = _is_sweep_entry(entry)
         if not mine:

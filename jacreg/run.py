@@ -5,13 +5,14 @@ from __future__ import annotations
 import logging
 import platform
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from ._version import __version__
 from .config import RunConfig, load_config
-from .errors import ConfigError
+from .errors import ConfigError, JacregWarning
 from .io import read_field, read_pair
 from .methods import register
 from .outputs import staged_folder
@@ -103,7 +104,19 @@ def run_experiment(
                          size, cycle.iterations, cycle.stop_reason)
             write_result(staging, result, log)
             log.info("done in %.2f s", time.perf_counter() - started)
+            if config.output.report:  # last, and never at the cost of the numbers
+                _write_report(staging, folder.name, log)
         finally:
             log.removeHandler(handler)
             handler.close()
     return folder, result
+
+
+def _write_report(staging: Path, name: str, log: logging.Logger) -> None:
+    """``report.html`` into the finished run folder; a failure is logged and warned, not raised."""
+    from .report.run_page import try_write_run_report
+
+    problem = try_write_run_report(staging, name=name)
+    if problem is not None:
+        log.warning("%s", problem)
+        warnings.warn(problem, JacregWarning, stacklevel=3)

@@ -17,13 +17,9 @@ import pytest
 import yaml
 
 from jacreg.errors import OutputExistsError
-from jacreg.html_index import write_index
-from jacreg.html_report import (
-    METRIC_DESCRIPTIONS,
-    try_write_run_report,
-    write_outline,
-    write_run_report,
-)
+from jacreg.report.index_page import write_index
+from jacreg.report.page import METRIC_DESCRIPTIONS
+from jacreg.report.run_page import try_write_run_report, write_outline, write_run_report
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "32" / "phantom_rot10"
@@ -355,15 +351,14 @@ def test_output_report_key_defaults_to_true():
     assert RunConfig.model_validate({"output": {"report": False}}).output.report is False
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17 merge: outputs.RUN_NAMES and SWEEP_FILES do not "
-                   "list the pages yet, so --force refuses a folder holding them; remove this "
-                   "mark once they do")
 def test_force_may_replace_folders_holding_the_pages():
     from jacreg import outputs
-    from jacreg.html_index import INDEX_NAMES
-    from jacreg.html_report import REPORT_NAMES
+    from jacreg.report.index_page import INDEX_NAMES
+    from jacreg.report.page import REPORT_NAMES
 
-    assert REPORT_NAMES <= outputs.RUN_NAMES
+    patterns = outputs.RUN_NAME_PATTERNS
+    assert all(name in outputs.RUN_NAMES or any(p.fullmatch(name) for p in patterns)
+               for name in REPORT_NAMES)
     assert all(name in outputs.SWEEP_FILES
                or any(p.fullmatch(name) for p in outputs.SWEEP_FILE_PATTERNS)
                for name in INDEX_NAMES)

@@ -80,12 +80,13 @@ from here and may still complete.
 from __future__ import annotations
 
 import contextlib
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError
+from ..errors import ConfigError, JacregWarning
 from ..outputs import folder_lock, refuse_protected, reported_os_errors
 from .execution import _runner, _Task, connect, finished_metrics, run_point
 from .spec import (
@@ -325,9 +326,26 @@ def _sweep_locked(sweep: Sweep, points: Sequence[GridPoint], folder: Path,
     rows = summary_rows(sweep, points, outcomes)
     write_summary(folder, sweep, rows)
     write_montages(folder, sweep, points, rows, configs)
+    if _report_wanted(sweep):
+        _write_index(folder, sweep)
     return SweepResult(
         folder, rows,
         ran=[t.point.run_id for t in tasks if outcomes[t.point.run_id]["status"] == "finished"],
         reused=[p.run_id for p in points if outcomes[p.run_id].get("reused")],
         failed=[p.run_id for p in points if outcomes[p.run_id]["status"] == "failed"],
     )
+
+
+def _report_wanted(sweep: Sweep) -> bool:
+    """``output.report`` of the sweep's run part (default true)."""
+    output = sweep.run.get("output")
+    return not (isinstance(output, dict) and output.get("report") is False)
+
+
+def _write_index(folder: Path, sweep: Sweep) -> None:
+    """``index.html`` over ``summary.csv``; a failure is warned, never raised."""
+    from ..report.index_page import try_write_index
+
+    problem = try_write_index(folder, title=f"{sweep.path.name}: sweep")
+    if problem is not None:
+        warnings.warn(problem, JacregWarning, stacklevel=3)
