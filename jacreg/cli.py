@@ -213,7 +213,12 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
     if not quiet:
         click.echo(f"{result.folder}: {len(result.rows)} runs ({len(result.ran)} run now, "
                    f"{len(result.reused)} reused, {len(result.failed)} failed); summary.csv, "
-                   "montage.png", err=True)
+                   "montage.png, index.html", err=True)
+    diverged = [row["run_id"] for row in result.rows if row.get("diverged") is True]
+    if diverged:  # the runs' own warnings stay in their folders; one line for all of them
+        click.echo(f"jacreg: warning: {len(diverged)} of {len(result.rows)} grid points made the "
+                   f"images less similar than not moving (diverged in summary.csv), e.g. "
+                   f"{diverged[0]}", err=True)
     if result.failed:  # said even with -q: a sweep is not done while a point has failed
         _fail(f"{len(result.failed)} of {len(result.rows)} grid points failed; "
               f"see {result.folder / 'summary.csv'}", 1)

@@ -300,3 +300,17 @@ def test_callback_counts_every_grid_point_and_the_failures(tmp_path, monkeypatch
     assert [(r.done, r.total, r.failed) for r in reports] == [(0, 3, 0), (1, 3, 1), (2, 3, 2),
                                                               (3, 3, 3)]
     assert capsys.readouterr().out == ""  # the library prints nothing
+
+
+def test_diverged_points_are_one_line_and_a_summary_column(tmp_path, monkeypatch):
+    # every run counts as diverged: its own warning stays out of the sweep's stderr
+    monkeypatch.setattr("jacreg.result.DIVERGED_NCC", -2.0)
+    config = write_config(tmp_path / "config", {"optimize.step": [0.5, 0.25]})
+    result = CliRunner().invoke(main, ["sweep", str(config), "-o", str(tmp_path / "out"),
+                                       "-j", "1", "-q"])
+    assert result.exit_code == 0, result.output
+    lines = [line for line in result.output.splitlines() if line]
+    assert lines == [f"jacreg: warning: 2 of 2 grid points made the images less similar than "
+                     f"not moving (diverged in summary.csv), e.g. {lines[0].rsplit(' ', 1)[1]}"]
+    assert [row["diverged"] for row in read_summary(tmp_path / "out")] == ["True", "True"]
+    assert (tmp_path / "out" / "index.html").is_file()

@@ -32,7 +32,8 @@ Output folder
 ``OUT/summary.csv``         one row per grid point in grid order: run id, status (``finished``,
                             ``failed`` or ``pending``, i.e. not run), the varied values, SAD,
                             NCC/MSE before and after, fold fraction, iterations, wall time,
-                            EPE columns when a ground truth is given, and the error if any
+                            diverged, EPE columns when a ground truth is given, and the error
+``OUT/index.html``          the summary as a sortable page linking each run's report.html
 ``OUT/montage.png``         the warped images as a labelled table, reference and matching beside
 ``OUT/montage_grid.png``    the same table of each run's final mesh over the reference image
 ``OUT/sweep.yaml``          the sweep config as read; marks the folder as this sweep's

@@ -9,6 +9,7 @@ import os
 import signal
 import traceback
 import uuid
+import warnings
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ from typing import Any
 import yaml
 
 from ..config import RunConfig
-from ..errors import JacregError, MissingExtraError, UsageError
+from ..errors import JacregError, JacregNotice, JacregWarning, MissingExtraError, UsageError
 from ..run import run_experiment
 from .spec import GridPoint
 
@@ -57,8 +58,14 @@ def run_point(config: dict[str, Any], folder: str) -> dict[str, Any]:
         (with ``"traceback"`` for an error jacreg did not raise on purpose).
     """
     try:
-        _, result = run_experiment(RunConfig.model_validate(config), folder, force=True,
-                                   progress=False)
+        # a worker's warnings would reach the terminal as Python's two-line messages, one
+        # process at a time; what they say is in the run's metrics.json and run.log (and the
+        # summary's ``diverged`` column), so they are kept out of the sweep's stderr
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", JacregWarning)
+            warnings.simplefilter("ignore", JacregNotice)
+            _, result = run_experiment(RunConfig.model_validate(config), folder, force=True,
+                                       progress=False)
     except JacregError as exc:
         return {"status": "failed", "error": str(exc)}
     except Exception as exc:  # one broken grid point must not end the sweep

@@ -30,7 +30,7 @@ from .spec import GridPoint, Sweep, label, short_names
 #: Metrics of ``metrics.json`` copied into every row of ``summary.csv``.
 SUMMARY_METRICS = (
     "sad_initial", "sad_final", "ncc_before", "ncc_after", "mse_before", "mse_after",
-    "fold_fraction", "iterations", "wall_time_s",
+    "fold_fraction", "iterations", "wall_time_s", "diverged",
 )
 #: Ground-truth metrics, as columns when any run has them.
 EPE_METRICS = ("epe_mean", "epe_identity", "epe_ratio")
