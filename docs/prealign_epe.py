@@ -3,7 +3,7 @@
 Run from the repository root: ``.venv/bin/python docs/prealign_epe.py [SIZE ...]`` (default
 32 64). Until the ``prealign:`` config key is wired into the driver, this does by hand what the
 driver will do: estimate ``A``, register the reference to ``resample(matching, A)`` with the
-defaults, and compose the field (:func:`jacreg.prealign.compose`). Prints a Markdown table of
+defaults, and compose the field (:func:`jacreg.core.prealign.compose`). Prints a Markdown table of
 the mean end-point error (px, interior: a 10 % border left out) and its ratio to the identity's.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 import jacreg
-from jacreg import prealign
+from jacreg.core import prealign
 from jacreg.io import read_image
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "prealign"

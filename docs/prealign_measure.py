@@ -1,4 +1,4 @@
-"""Measure the pre-alignment estimators of :mod:`jacreg.prealign` on the bundled samples.
+"""Measure the pre-alignment estimators of :mod:`jacreg.core.prealign` on the bundled samples.
 
 Run from the repository root: ``.venv/bin/python docs/prealign_measure.py``. Prints a
 Markdown table: per pair and estimator the mean end-point error (px, interior: a 10 %
@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from jacreg import prealign
+from jacreg.core import prealign
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples"
 PAIRS = ("phantom_rot30_scale095", "phantom_rot45_scale110", "photo_rot25_scale090",

@@ -18,6 +18,7 @@ Points given in reference pixel coordinates map to ``x + u(x)`` in the matching 
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,7 @@ import numpy as np
 from scipy import ndimage
 
 from .core.mesh import rasterize
+from .core.prealign import resample
 from .errors import ImageError, OutputExistsError, UsageError
 from .export import _read_nodes, write_complete
 
@@ -39,6 +41,9 @@ class RunMap:
 
     final: np.ndarray  # (H, W, 2) node positions (x, y) in the reference frame
     field: np.ndarray  # (H, W, 2) (dx, dy): reference(x) = matching(x + field(x))
+    #: (2, 3) pre-alignment of the run (metrics.json ``prealign_matrix``): the mesh lives on
+    #: the matching image resampled by it; ``None`` for a run without one
+    prealign_matrix: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -49,7 +54,20 @@ class RunMap:
 def read_run_map(run_folder: str | Path) -> RunMap:
     """The mesh and the field of a run folder's ``nodes.npz``."""
     arrays = _read_nodes(run_folder, ("final", "field"))
-    return RunMap(final=arrays["final"], field=arrays["field"])
+    return RunMap(final=arrays["final"], field=arrays["field"],
+                  prealign_matrix=_prealign_matrix(Path(run_folder)))
+
+
+def _prealign_matrix(run_folder: Path) -> np.ndarray | None:
+    """``prealign_matrix`` of the run's metrics.json, ``None`` when absent or the identity."""
+    try:
+        metrics = json.loads((run_folder / "metrics.json").read_text(encoding="utf-8"))
+        matrix = np.asarray(metrics["prealign_matrix"], dtype=np.float64)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # a run of jacreg 0.1.0, or no metrics: no pre-alignment
+    if matrix.shape != (2, 3) or np.array_equal(matrix, np.eye(2, 3)):
+        return None
+    return matrix
 
 
 def warp_image(run: RunMap, image: np.ndarray, *, labels: bool = False) -> np.ndarray:
@@ -74,6 +92,9 @@ def warp_image(run: RunMap, image: np.ndarray, *, labels: bool = False) -> np.nd
     if labels:
         return _nearest(run.field, image)
     planes = image[..., None] if image.ndim == 2 else image
+    if run.prealign_matrix is not None:  # the mesh lives on the pre-aligned image
+        planes = np.stack([resample(planes[..., c].astype(np.float64), run.prealign_matrix)
+                           for c in range(planes.shape[2])], axis=-1)
     warped = np.stack([rasterize(run.final, planes[..., c], run.shape)[0]
                        for c in range(planes.shape[2])], axis=-1)  # a loop over channels only
     if np.issubdtype(image.dtype, np.integer):

@@ -27,6 +27,7 @@ from .errors import ConfigError
 ApplyTo = Literal["both", "reference", "matching", "none"]
 Mode = Literal["global", "local-rigid", "local-non-rigid"]
 Method = Literal["jacobian", "opencv-dis", "opencv-farneback", "simpleitk-demons"]
+Prealign = Literal["none", "translation", "rigid", "similarity", "affine"]
 
 #: The thesis's determinant threshold of 1 on a 0..255 scale, on the [0, 1] scale used here.
 THESIS_DAMPING = 1.0 / 255.0**2
@@ -187,6 +188,11 @@ class RunConfig(_Section):
     ground_truth: str | None = Field(None, description="Optional .npy field (H, W, 2).")
     mode: Mode = Field("global", description="global, local-rigid or local-non-rigid.")
     method: Method = Field("jacobian", description="jacobian or a baseline.")
+    prealign: Prealign = Field(
+        "none",
+        description="Global transform estimated first (none, translation, rigid, similarity, "
+        "affine); the registration starts from it and every output is of the composed map.",
+    )
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
     multiscale: MultiscaleConfig = Field(default_factory=MultiscaleConfig)
     optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
@@ -203,6 +209,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 8-bit units), no fold guard, nodes free to leave the image, and a node per pixel
     # in every cycle (no downsampled cycles).
     "thesis": {
+        "prealign": "none",
         "preprocess": {
             "perona_malik": {"conductance": 0.2, "conductance_scale": "relative",
                              "dt": 0.125, "function": "exponential"},

@@ -17,6 +17,7 @@ import numpy as np
 from ._version import __version__
 from .core.mesh import FILL_VALUE, Rendering, fold_fraction, rasterize
 from .core.metrics import endpoint_error, map_jacobian_min, mse, mutual_information, ncc
+from .core.prealign import resample
 from .errors import JacregWarning
 
 if TYPE_CHECKING:  # types only: the config schema sits above this module
@@ -77,6 +78,10 @@ class Registration:
         True when ``warped`` was rasterised from the deformed mesh (the Jacobian
         method), False when it was resampled along ``field`` (the baselines);
         :meth:`warp` carries other images the same way.
+    prealign_matrix : ndarray, shape (2, 3), optional
+        The pre-alignment (``prealign``): reference pixel (x, y, 1) to matching pixel
+        (x, y). The mesh positions (``original``, ``final``) are then in the frame of
+        the pre-aligned matching image; ``field`` is of the composed map.
     """
 
     config: RunConfig
@@ -99,6 +104,7 @@ class Registration:
     snapshots: list[tuple[int, np.ndarray]] = field(default_factory=list)
     metrics: dict[str, Any] = field(default_factory=dict)
     warped_by_mesh: bool = True
+    prealign_matrix: np.ndarray | None = None
 
     @property
     def warped(self) -> np.ndarray:
@@ -149,6 +155,8 @@ class Registration:
     def _warp_plane(self, plane: np.ndarray, order: int) -> np.ndarray:
         """One channel carried into the reference frame (float64)."""
         if order == 1 and self.warped_by_mesh:
+            if self.prealign_matrix is not None:  # the mesh lives on the pre-aligned image
+                plane = resample(plane, self.prealign_matrix)
             return rasterize(self.final, plane, plane.shape)[0]
         h, w = plane.shape
         grid_x = np.arange(w, dtype=np.float32)[None, :] + self.field[..., 0]
@@ -208,6 +216,8 @@ def compute_metrics(
         ),
         "iterations": int(sum(c.iterations for c in result.cycles)),
         "cycles": [vars(c) for c in result.cycles],
+        "prealign_matrix": (np.eye(2, 3) if result.prealign_matrix is None
+                            else result.prealign_matrix).tolist(),
         "wall_time_s": wall_time_s,
         "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
         "jacreg_version": __version__,

@@ -104,7 +104,8 @@ def run_experiment(
                          size, cycle.iterations, cycle.stop_reason)
             write_result(staging, result, log)
             log.info("done in %.2f s", time.perf_counter() - started)
-            if config.output.report:  # last, and never at the cost of the numbers
+            if config.output.report and config.output.pictures != "none":
+                # last, and never at the cost of the numbers; a page of no pictures is none
                 _write_report(staging, folder.name, log)
         finally:
             log.removeHandler(handler)

@@ -210,7 +210,9 @@ def test_pictures_none_and_basic(write_config, tmp_path):
     assert json.loads((folder / "metrics.json").read_text())["pictures_skipped"] == []
     folder, _ = run_experiment(_fast_config(write_config, "basic"), tmp_path / "basic",
                                progress=False)
-    assert {p.name for p in folder.glob("*.png")} == DATA_PNGS | set(folder_writer.BASIC_PICTURES)
+    page = {"outline.png", "epe.png"}  # the report page's own (output.report)
+    assert ({p.name for p in folder.glob("*.png")}
+            == DATA_PNGS | set(folder_writer.BASIC_PICTURES) | page)
 
 
 @pytest.mark.slow

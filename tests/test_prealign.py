@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from jacreg import prealign
+from jacreg.core import prealign
 
 from .conftest import SAMPLES
 
@@ -169,3 +169,38 @@ def test_prealign_samples_are_the_generators_and_follow_the_convention():
         smooth = [cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0)[4:-4, 4:-4]
                   for image in (reference, matching, warped)]
         assert np.abs(smooth[0] - smooth[2]).mean() <= 0.15 * np.abs(smooth[0] - smooth[1]).mean()
+
+
+@pytest.mark.slow
+def test_prealign_key_registers_a_large_rotation_and_every_output_is_of_the_composed_map(
+        tmp_path):
+    import jacreg
+    from jacreg.apply import read_run_map, warp_image
+    from jacreg.run import run_experiment
+
+    reference, matching, truth = _pair("phantom_rot30_scale095", 32)
+    fast = {"preprocess.blur.count": 8, "multiscale.step": 4}
+    plain = jacreg.register(reference, matching, fast, ground_truth=truth)
+    aligned = jacreg.register(reference, matching, {**fast, "prealign": "similarity"},
+                              ground_truth=truth)
+    assert aligned.metrics["epe_ratio"] < 0.25 * plain.metrics["epe_ratio"]
+    angle, scale = prealign.angle_and_scale(np.asarray(aligned.metrics["prealign_matrix"]))
+    assert abs(abs(angle) - 30) < 1.5 and abs(scale - 0.95) < 0.02
+    assert plain.metrics["prealign_matrix"] == np.eye(2, 3).tolist()
+    # ncc_before is the unaligned pair's; warp() and `jacreg apply` carry the original image
+    from jacreg.core.metrics import ncc
+
+    covered = aligned.rendering.covered
+    assert aligned.metrics["ncc_before"] == pytest.approx(
+        ncc(aligned.reference, aligned.matching, covered))
+    np.testing.assert_allclose(aligned.warp(aligned.matching)[covered],
+                               aligned.warped[covered], atol=1e-6)
+    config = tmp_path / "c.yaml"
+    folder = SAMPLES / "prealign" / "32" / "phantom_rot30_scale095"
+    config.write_text(f"reference: {folder / 'reference.png'}\nmatching: {folder / 'matching.png'}"
+                      "\nprealign: similarity\npreprocess: {blur: {count: 8}}\n"
+                      "multiscale: {step: 4}\noutput: {pictures: none}\n")
+    out, result = run_experiment(config, tmp_path / "out", progress=False)
+    applied = warp_image(read_run_map(out), matching)
+    written = cv2.imread(str(out / "warped.png"), cv2.IMREAD_GRAYSCALE)
+    assert np.abs(applied.astype(int) - written.astype(int))[result.rendering.covered].max() <= 1

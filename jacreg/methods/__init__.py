@@ -15,15 +15,18 @@ from __future__ import annotations
 
 import functools
 import os
+import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from ..config import RunConfig, resolve
-from ..errors import ConfigError
+from ..core import prealign
+from ..errors import ConfigError, JacregWarning
 from ..io import check_field, check_pair
-from ..result import Registration
+from ..result import Registration, compute_metrics
 from ..schedule import Callback
 from .baselines import demons_flow, dis_flow, farneback_flow, register_flow
 from .jacobian import register_jacobian
@@ -88,6 +91,9 @@ def register(
     reference, matching = check_pair(reference, matching)
     if ground_truth is not None:
         ground_truth = check_field(ground_truth, reference.shape)
+    if config.prealign != "none":
+        return _prealigned(reference, matching, config, ground_truth=ground_truth,
+                           progress=progress, callback=callback)
     method = METHODS[config.method]
     if not progress:
         return method(reference, matching, config, ground_truth=ground_truth, callback=callback)
@@ -95,6 +101,38 @@ def register(
 
     with progress_bar(callback) as report:
         return method(reference, matching, config, ground_truth=ground_truth, callback=report)
+
+
+def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, *,
+                ground_truth: np.ndarray | None, progress: bool,
+                callback: Callback | None) -> Registration:
+    """:func:`register` after a global pre-alignment ``A`` (``config.prealign``).
+
+    The method registers ``reference`` with the matching image resampled by ``A``
+    (``M(A x)``), so its mesh and ``warped`` are those of the pre-aligned pair; the
+    field becomes that of the composed map ``x -> A(x + u(x))``, and the metrics are
+    recomputed against the original matching image (``ncc_before`` is the unaligned pair's).
+    """
+    started = time.perf_counter()
+    matrix = prealign.estimate(reference, matching, config.prealign)
+    elastic = config.model_copy(update={"prealign": "none"})
+    with warnings.catch_warnings():  # judged once below, against the unaligned pair
+        warnings.simplefilter("ignore", JacregWarning)
+        result = register(reference, prealign.resample(matching, matrix), elastic,
+                          progress=progress, callback=callback)
+    result.config = config
+    result.matching = matching
+    result.prealign_matrix = matrix
+    result.rendering.field = prealign.compose(matrix, result.rendering.field).astype(np.float32)
+    metrics = result.metrics
+    result.metrics = compute_metrics(
+        result,
+        sad=(metrics["sad_initial"], metrics["sad_final"]) if metrics["sad_initial"] is not None
+        else None,
+        cost=(metrics["cost_initial"], metrics["cost_final"])
+        if metrics["cost_initial"] is not None else None,
+        ground_truth=ground_truth, wall_time_s=time.perf_counter() - started)
+    return result
 
 
 #: The keyword arguments of :func:`flow` and the config keys they set.

@@ -75,6 +75,7 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "optimize_time_s": "time of the optimization loops alone, s",
     "jacreg_version": "jacreg version that wrote the run",
     "pictures_skipped": "pictures that failed and were skipped",
+    "prealign_matrix": "the pre-alignment, reference pixel (x, y, 1) to matching pixel (x, y)",
     "diverged": "true when ncc_after is more than 0.01 below ncc_before",
     "epe_mean": "mean end-point error against the ground truth, px (10% border excluded)",
     "epe_identity": "the same for a zero field, px",
