@@ -346,9 +346,13 @@ def photo(x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
         Intensity in 0..255, bilinear in the photograph after a Gaussian
         prefilter of one supersample spacing (against aliasing at small sizes).
     """
+    return sample_photo(photo_gray(), x, y, size)
+
+
+def sample_photo(source: np.ndarray, x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
+    """:func:`photo` of any one-channel version ``source`` of the photograph (float32)."""
     left, top, side = PHOTO_CROP
     scale = side / size  # photo pixels per image pixel
-    source = photo_gray()
     sigma = scale / SUPERSAMPLING
     if sigma > 0.5:
         source = cv2.GaussianBlur(source, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
@@ -539,6 +543,8 @@ def make_pair(name: str, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     field : ndarray, shape (size, size, 2), float32
         ``(dx, dy)`` with ``reference(x) = matching(x + field(x))``.
     """
+    if name in MULTIMODAL_DESCRIPTIONS:
+        return multimodal_pair(name, size)[:3]
     image, (forward, inverse) = pair_definition(name, size)
     reference = quantize(render(image, size))
     matching = quantize(render(image, size, inverse))
@@ -622,7 +628,8 @@ def manifest_entry(size: int, name: str) -> dict:
         "reference": f"{rel}/reference.png",
         "matching": f"{rel}/matching.png",
         "field": f"{rel}/field.npy",
-        "description": DESCRIPTIONS[name],
+        "description": {**DESCRIPTIONS, **MULTIMODAL_DESCRIPTIONS}[name],
+        "modality": "multi" if name in MULTIMODAL_DESCRIPTIONS else "mono",
     }
 
 
@@ -638,10 +645,12 @@ def main(out_dir: Path = SAMPLES_DIR) -> None:
     print("size pair            identity remapped | smoothed: identity remapped | max|u| min detJ")
     manifest = []
     for size in SIZES:
-        for name in PAIRS:
+        for name in PAIRS + (MULTIMODAL_PAIRS if size in MULTIMODAL_SIZES else ()):
             reference, matching, field = make_pair(name, size)
-            raw = check_pair(reference, matching, field)
-            smooth = check_pair(reference, matching, field, sigma=1.0)
+            # a multi-modal pair is checked in the matching's modality (its companion)
+            companion = multimodal_pair(name, size)[3] if name in MULTIMODAL_PAIRS else reference
+            raw = check_pair(companion, matching, field)
+            smooth = check_pair(companion, matching, field, sigma=1.0)
             max_u = float(np.hypot(field[..., 0], field[..., 1]).max())
             min_jac = float(jacobian_determinant(field).min())
             print(
@@ -653,6 +662,112 @@ def main(out_dir: Path = SAMPLES_DIR) -> None:
             write_pair(out_dir / str(size) / name, reference, matching, field)
             manifest.append(manifest_entry(size, name))
     (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+
+
+# ---------------------------------------------------------------------------
+# Multi-modal pairs: the same scene and motion, the matching image in another contrast
+
+#: Intensity remaps of the matching image, by name: ``remap(v)`` for v on the 0..1 scale.
+#: ``t2bias`` adds a smooth multiplicative bias field on top (:func:`bias_field`).
+T2_LIKE_LEVELS = (
+    # phantom levels (background, brain, inner structures, skull) -> T2-like levels:
+    # dark background, brain and skull swapped in brightness, inner structures darker
+    (0.0, 0.4, 0.6, 0.8, 1.0),
+    (0.05, 0.75, 0.35, 0.9, 0.15),
+)
+
+MULTIMODAL_REMAPS = {
+    "inverted": lambda v: 1.0 - v,
+    # non-monotone (up, then down): 0 -> 0.5, brain 0.4 -> 0.98, 0.6 -> 0.79, skull 1 -> 0
+    "nonmonotone": lambda v: 0.5 + 0.5 * np.sin(1.5 * np.pi * v),
+    "t2bias": lambda v: np.interp(v, *T2_LIKE_LEVELS),
+}
+
+BIAS_AMPLITUDE = 0.3
+"""Relative amplitude of the ``t2bias`` bias field (multiplier in ``[1 - a, 1 + a]``)."""
+
+PHOTO_CHANNELS = (2, 0)
+"""Colour channels (OpenCV BGR order) of ``photo_channels``: red reference, blue matching."""
+
+MULTIMODAL_BASES = ("phantom_rot10", "elastic")
+"""Mono-modal pairs whose matching image is remapped (the issue's rotation and elastic field)."""
+
+MULTIMODAL_DESCRIPTIONS = {
+    **{
+        f"{base}_{remap}": f"{base} with the matching image's intensities {text}."
+        for base in MULTIMODAL_BASES
+        for remap, text in (
+            ("inverted", "inverted (255 - I)"),
+            ("nonmonotone", "remapped non-monotonically, 0.5 + 0.5 sin(1.5 pi I) on 0..1"),
+            ("t2bias", "remapped to a T2-like contrast (piecewise linear, brain and skull "
+                       "swapped in brightness) times a smooth bias field (+-30 %)"),
+        )
+    },
+    "photo_channels": "Two colour channels of one photograph (face crop of matplotlib's "
+    "grace_hopper.jpg): red reference, blue matching with the elastic deformation.",
+}
+
+MULTIMODAL_PAIRS = tuple(MULTIMODAL_DESCRIPTIONS)
+"""Names of the multi-modal pairs (manifest ``"modality": "multi"``)."""
+
+MULTIMODAL_SIZES = (32, 64, 128)
+"""Sizes of the multi-modal pairs (not 256 px: the samples folder stays small)."""
+
+
+def bias_field(size: int) -> np.ndarray:
+    """Smooth multiplicative bias ``1 + a cos(...)`` over the image (size-independent shape)."""
+    gx, gy = pixel_grid(size)
+    u, v = gx / (size - 1), gy / (size - 1)
+    return 1.0 + BIAS_AMPLITUDE * np.cos(np.pi * (0.8 * u + 0.5 * v - 0.3))
+
+
+def remapped_image(image: Image, remap: str) -> Image:
+    """The analytic ``image`` in another contrast, ``MULTIMODAL_REMAPS[remap]`` on 0..1.
+
+    The remap is applied before the supersampling average, as an acquisition in
+    that contrast would show the scene (not to the 8-bit pixels afterwards).
+    """
+    return lambda x, y, size: 255.0 * MULTIMODAL_REMAPS[remap](image(x, y, size) / 255.0)
+
+
+def photo_channel(channel: int) -> Image:
+    """The analytic image of one colour channel (BGR index) of the sample photograph."""
+    from matplotlib import cbook  # only the photograph pairs need matplotlib
+
+    path = cbook.get_sample_data(PHOTO_NAME, asfileobj=False)
+    colour = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if colour is None:
+        raise OSError(f"could not read matplotlib's sample photograph {path}")
+    source = np.ascontiguousarray(colour[..., channel], dtype=np.float32)
+    return lambda x, y, size: sample_photo(source, x, y, size)
+
+
+def multimodal_pair(name: str, size: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One multi-modal pair and its companion, the reference in the matching's modality.
+
+    Returns
+    -------
+    reference, matching : ndarray, shape (size, size), uint8
+    field : ndarray, shape (size, size, 2), float32
+        ``(dx, dy)``: ``companion(x) = matching(x + field(x))``.
+    companion : ndarray, shape (size, size), uint8
+        What the reference looks like in the matching image's contrast (for the checks).
+    """
+    if name == "photo_channels":
+        forward, inverse = elastic(size)
+        ref_image, mat_image = (photo_channel(c) for c in PHOTO_CHANNELS)
+        companion = quantize(render(mat_image, size))
+        return (quantize(render(ref_image, size)), quantize(render(mat_image, size, inverse)),
+                field_from_transform(forward, size), companion)
+    base, remap = name.rsplit("_", 1)
+    if base not in MULTIMODAL_BASES or remap not in MULTIMODAL_REMAPS:
+        raise ValueError(f"unknown multi-modal pair {name!r}; expected one of {MULTIMODAL_PAIRS}")
+    image, (forward, inverse) = pair_definition(base, size)
+    other = remapped_image(image, remap)
+    bias = bias_field(size) if remap == "t2bias" else 1.0  # in the matching's frame
+    return (quantize(render(image, size)), quantize(bias * render(other, size, inverse)),
+            field_from_transform(forward, size), quantize(bias * render(other, size)))
 
 
 if __name__ == "__main__":

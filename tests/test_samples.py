@@ -15,7 +15,9 @@ import pytest
 
 SAMPLES = Path(__file__).parents[1] / "samples"
 MANIFEST = json.loads((SAMPLES / "manifest.json").read_text())
-SMALL = [e for e in MANIFEST if e["size"] in (32, 64)]
+MONO = [e for e in MANIFEST if e.get("modality", "mono") == "mono"]
+# multi-modal pairs are checked in tests/test_similarity.py (in the matching's contrast)
+SMALL = [e for e in MONO if e["size"] in (32, 64)]
 
 # At 32 px the 5 degree rotation moves the interior by < 1 px on average; the
 # bilinear interpolation error of the sub-pixel thin skull is then as large
@@ -63,8 +65,9 @@ def make_samples():
 def test_manifest_lists_every_size_and_pair():
     keys = [(e["size"], e["pair"]) for e in MANIFEST]
     assert len(keys) == len(set(keys))
-    sizes = {e["size"] for e in MANIFEST}
-    pairs = {e["pair"] for e in MANIFEST}
+    keys = [(e["size"], e["pair"]) for e in MONO]
+    sizes = {e["size"] for e in MONO}
+    pairs = {e["pair"] for e in MONO}
     assert sizes == {32, 64, 128, 256}
     assert len(keys) == len(sizes) * len(pairs)
 
