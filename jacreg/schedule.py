@@ -402,6 +402,10 @@ def register(
 #: ``diverged``: the NCC after the run is below the NCC before by more than this.
 DIVERGED_NCC = 0.01
 
+#: ``diverged``: the mutual information after the run is below the one before by more than
+#: this fraction of it (MI, unlike the NCC, does not depend on the pair's contrasts).
+DIVERGED_MI = 0.02
+
 
 def compute_metrics(
     result: RegistrationResult,
@@ -428,6 +432,10 @@ def compute_metrics(
         "mse_after": mse(ref, warped, covered),
         "mi_before": mutual_information(ref[covered], mat[covered]),
         "mi_after": mutual_information(ref[covered], warped[covered]),
+        # over the whole reference, uncovered pixels as the warped image's 0: a mesh driven
+        # off the image loses information, which the covered-only figures hide
+        "mi_image_before": mutual_information(ref, mat),
+        "mi_image_after": mutual_information(ref, warped),
         "coverage": float(covered.mean()),
         "fold_fraction": fold_fraction(result.final),
         "jacobian_min": map_jacobian_min(result.rendering.field),
@@ -440,11 +448,12 @@ def compute_metrics(
         "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
         "jacreg_version": __version__,
     }
-    metrics["diverged"] = bool(metrics["ncc_after"] < metrics["ncc_before"] - DIVERGED_NCC)
+    before, after = metrics["mi_image_before"], metrics["mi_image_after"]
+    metrics["diverged"] = bool(after < (1 - DIVERGED_MI) * before)
     if metrics["diverged"]:
         warnings.warn(
-            "the registration made the images less similar than not moving (NCC "
-            f"{metrics['ncc_before']:.2f} -> {metrics['ncc_after']:.2f}); the result is "
+            "the registration made the images less similar than not moving (mutual information "
+            f"{before:.2f} -> {after:.2f}); the result is "
             "probably not usable: compare the settings with the defaults (jacreg validate)"
             + ("; the thesis preset can do this by design"
                if result.config.preset == "thesis" else ""),

@@ -180,21 +180,22 @@ def test_a_run_worse_than_not_moving_warns_and_says_diverged(smooth_pair):
     result = jacreg.register(reference, matching, settings)
     assert result.metrics["diverged"] is False
     assert result.metrics["ncc_after"] >= result.metrics["ncc_before"]
-    with pytest.warns(JacregWarning, match=r"less similar than not moving \(NCC 0\.\d\d -> "):
-        result = jacreg.register(reference, matching,
-                                 {**settings, "optimize.regularization.weight": 1e6})
+    with pytest.warns(JacregWarning,
+                      match=r"less similar than not moving \(mutual information \d\.\d\d -> "):
+        # inverted contrast: the SSD intensity term drives the mesh off the blobs
+        result = jacreg.register(reference, 1.0 - matching, settings)
     assert result.metrics["diverged"] is True
-    assert result.metrics["ncc_after"] < result.metrics["ncc_before"] - 0.01
+    assert result.metrics["mi_image_after"] < 0.98 * result.metrics["mi_image_before"]
 
 
 def test_the_cli_shows_divergence_as_one_warning_line(runner, write_config, tmp_path):
-    path = write_config({**sample_paths("elastic"), **FAST,
-                         "optimize": {"regularization": {"weight": 1e6}}})
+    path = write_config({**sample_paths("elastic_inverted"), **FAST})
     result = runner.invoke(main, ["run", str(path), "-o", str(tmp_path / "out"), "-q"])
     assert result.exit_code == 0, result.output
     lines = result.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith(
-        "jacreg: warning: the registration made the images less similar than not moving (NCC ")
+        "jacreg: warning: the registration made the images less similar than not moving "
+        "(mutual information ")
     metrics = _strict((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["diverged"] is True and "ncc_after" in metrics
 
