@@ -151,6 +151,17 @@ class OptimizeConfig(_Section):
     keep_inside: bool = Field(
         True, description="Keep nodes within a margin of the image (a tenth of a side, >= 2 px)."
     )
+    similarity: Literal["ssd", "ncc", "mi"] = Field(
+        "ssd",
+        description="Intensity term weighted by intensity_weight: SSD (R(p) - M_k)^2, local "
+        "NCC^2 (ANTs CC) or mutual information (Mattes); ncc and mi work across modalities.",
+    )
+    ncc_radius: int = Field(2, ge=1, le=50, description="Window radius (px) of similarity: ncc.")
+    mi_bins: int = Field(32, ge=4, le=256, description="Histogram bins per image (similarity mi).")
+    max_displacement: float = Field(
+        0.25, ge=0, le=10,
+        description="Nodes travel at most this fraction of the image side (0 = no bound).",
+    )
 
 
 class StopConfig(_Section):
@@ -213,6 +224,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "near_zero": 1e-9,
             "gradient": "forward",
             "keep_inside": False,
+            "max_displacement": 0.0,
             "regularization": {
                 "kind": "neighbour-average",
                 "weight": 1.0,

@@ -26,6 +26,7 @@ import numpy as np
 
 from .sampling import as_vectors, edge_normalize, image_gradient, row_bands, sample
 from .settings import StepSettings
+from .similarity import LazyState, similarity_of
 
 
 def determinant_map(
@@ -64,6 +65,7 @@ class NodeFeatures:
     value: np.ndarray  # preprocessed matching intensity M(x_k)
     grad_norm: np.ndarray  # |∇M(x_k)| of the raw gradient (information weight)
     information_scale: float = 1.0  # factor on |gM| / |d| (downsampled levels: jacreg.core.pyramid)
+    similarity: LazyState | None = None  # optimize.similarity other than ssd (core.similarity)
 
     @cached_property
     def m_conj(self) -> np.ndarray:
@@ -142,7 +144,16 @@ def node_features(matching: np.ndarray, config: StepSettings,
         value=np.asarray(matching, dtype=np.float32),
         grad_norm=np.hypot(mat_x, mat_y).astype(np.float32),
         information_scale=information_scale,
+        similarity=_similarity_state(matching, config),
     )
+
+
+def _similarity_state(matching: np.ndarray, config: StepSettings) -> LazyState | None:
+    """The cycle's state of ``optimize.similarity`` (None for the inline SSD term or no weight)."""
+    similarity = similarity_of(config)
+    if similarity is None or config.intensity_weight <= 0:
+        return None
+    return LazyState(similarity, np.asarray(matching, dtype=np.float32), config)
 
 
 def evaluate(
@@ -165,6 +176,8 @@ def evaluate(
     positions = np.ascontiguousarray(positions, dtype=np.float32)
     direction = np.empty((*shape, 2), dtype=np.float32)
     det = cost = free = None
+    if nodes.similarity is not None:  # global / windowed statistics: once per evaluation
+        nodes.similarity.update(fields.values[..., 2], sample(fields.values, positions)[..., 2])
     for rows in row_bands(shape):
         part = evaluate_rows(fields, nodes, rows, positions[rows], config,
                              direction_only=direction_only)
@@ -272,7 +285,15 @@ def evaluate_rows(
     grad += derivs[..., 1] * factor_b
     free = None
     scale = values[..., 3]
-    if config.intensity_weight > 0:  # + w (R - M)^2, gradient 2 w (R - M) s G
+    if nodes.similarity is not None:  # + w s_k(p), gradient w ds/dW s G (core.similarity)
+        weight = np.float32(config.intensity_weight)
+        term_cost, slope = nodes.similarity.term(rows, values[..., 2], direction_only)
+        if not direction_only:
+            cost += weight * term_cost
+        slope *= weight
+        slope *= scale
+        grad += gradient * slope
+    elif config.intensity_weight > 0:  # + w (R - M)^2, gradient 2 w (R - M) s G
         weight = np.float32(config.intensity_weight)
         residual = np.subtract(values[..., 2], nodes.value[rows])
         if not direction_only:
@@ -363,6 +384,7 @@ class Objective:
             "step": config.step / factor,
             "edge_eps": config.edge_eps * factor,
             "plateau_threshold": config.plateau_threshold * factor,
+            "ncc_radius": max(1, round(config.ncc_radius / factor)),
             "regularization": replace(reg, fluid_sigma=reg.fluid_sigma / factor,
                                       elastic_sigma=reg.elastic_sigma / factor),
         }

@@ -30,6 +30,7 @@ from .objectives import Evaluation, NodeFeatures, ReferenceFields, evaluate, eva
 from .regularizers import clip_inside, regularizer_of, smooth_field
 from .sampling import as_complex, as_vectors, row_bands
 from .settings import StepSettings, StopSettings
+from .similarity import clip_displacement
 
 
 def damping_weight(cost: np.ndarray, d_ref: float) -> np.ndarray:
@@ -328,6 +329,8 @@ def node_velocity(
         target = np.add(velocity, positions, out=velocity)
     if config.keep_inside:
         target = clip_inside(target)
+    if config.max_displacement > 0:
+        target = clip_displacement(target, config.max_displacement)
     velocity = np.subtract(target, positions, out=target)
     if config.fold_guard:
         velocity = fold_guard(positions, velocity)

@@ -12,7 +12,7 @@ where a copy with changes is made (:func:`dataclasses.replace`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any
 
 #: The thesis's determinant threshold of 1 on a 0..255 scale, on the [0, 1] scale used here.
@@ -26,6 +26,9 @@ def _from_attributes(cls: type, source: Any, nested: dict[str, type] | None = No
     nested = nested or {}
     values = {}
     for item in fields(cls):
+        if item.default is not MISSING and not hasattr(source, item.name):
+            values[item.name] = item.default  # a key added later: sources need not have it
+            continue
         value = getattr(source, item.name)
         if item.name in nested:
             value = nested[item.name].coerce(value)
@@ -71,6 +74,10 @@ class StepSettings:
     regularization: RegularizationSettings = field(default_factory=RegularizationSettings)
     gradient: str = "central"
     keep_inside: bool = True
+    similarity: str = "ssd"
+    ncc_radius: int = 2
+    mi_bins: int = 32
+    max_displacement: float = 0.25
 
     @classmethod
     def coerce(cls, source: Any) -> StepSettings:
