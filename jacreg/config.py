@@ -122,9 +122,11 @@ class OptimizeConfig(_Section):
         THESIS_DAMPING, ge=0, le=1e6,
         description="d_ref of w_d = min(|d|/d_ref, 1); 0 disables damping."
     )
-    objective: Literal["determinant", "normalized-determinant", "ngf"] = Field(
+    objective: Literal["determinant", "normalized-determinant", "ngf", "ngf-relative"] = Field(
         "ngf",
-        description="Cost per node: det, det of edge-normalised gradients, or NGF 1 - cos^2.",
+        description="Cost per node: det, det of edge-normalised gradients, or NGF 1 - cos^2 "
+        "(ngf-relative: edge_eps a fraction of each image's mean gradient norm, so "
+        "contrast-invariant).",
     )
     edge_eps: float = Field(
         0.1, ge=1e-6, le=1e3, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."

@@ -184,3 +184,55 @@ def test_max_displacement_bounds_a_run_driven_far_away():
     travel = {bound: np.abs(run.final - run.original).max() for bound, run in runs.items()}
     assert travel[0.0] > 3.0  # unbounded, nodes travel further than the bound
     assert travel[0.05] <= 0.05 * 32 + 1e-3
+
+
+# ---------------------------------------------------------------------------
+# the contrast-invariant gradient-structure objective
+
+
+def _costs(objective, reference, matching, positions):
+    """Per-node cost and direction of ``objective`` alone (no intensity term)."""
+    from jacreg.core.objectives import evaluate, node_features, reference_fields
+    from jacreg.core.settings import StepSettings
+
+    config = StepSettings(objective=objective, intensity_weight=0.0, edge_eps=0.2)
+    fields = reference_fields(reference.astype(np.float32), config)
+    nodes = node_features(matching.astype(np.float32), config)
+    ev = evaluate(fields, nodes, positions, config)
+    return ev.cost, ev.direction
+
+
+@pytest.mark.parametrize("remap", [lambda m: 1.0 - m, lambda m: 0.3 * m + 0.5,
+                                   lambda m: 0.2 - 2.5 * m], ids=["inverted", "a=0.3", "a=-2.5"])
+def test_ngf_relative_cost_is_invariant_to_the_matching_contrast(remap):
+    """cost(R, M) == cost(R, a M + b) for every a != 0 (sign and scale), node by node."""
+    reference, matching = _smooth_pair(shift=1.0)
+    rows, cols = np.mgrid[0:32, 0:32].astype(np.float32)
+    positions = np.stack([cols + 0.4, rows - 0.3], axis=-1)  # off the nodes' pixels
+    cost, direction = _costs("ngf-relative", reference, matching, positions)
+    other_cost, other_direction = _costs("ngf-relative", reference, remap(matching), positions)
+    assert cost.mean() > 0.01  # a misaligned pair: the cost is not trivially zero
+    np.testing.assert_allclose(other_cost, cost, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(other_direction, direction, atol=1e-3)
+
+
+def test_plain_ngf_cost_depends_on_the_contrast_scale():
+    """The fixed eps of ``ngf`` is what breaks the invariance (so the test above can fail)."""
+    reference, matching = _smooth_pair(shift=1.0)
+    rows, cols = np.mgrid[0:32, 0:32].astype(np.float32)
+    positions = np.stack([cols, rows], axis=-1)
+    cost, _ = _costs("ngf", reference, matching, positions)
+    scaled, _ = _costs("ngf", reference, 0.3 * matching + 0.5, positions)
+    assert abs(scaled.mean() - cost.mean()) > 0.05 * cost.mean()
+
+
+def test_ngf_relative_alone_registers_an_inverted_pair_as_the_same_pair():
+    import jacreg
+
+    reference, matching, field = _sample(32, "photo_translation")
+    settings = {**QUICK, "optimize.objective": "ngf-relative", "optimize.intensity_weight": 0.0,
+                "optimize.damping": 0.2}
+    same = jacreg.register(reference, matching, settings, ground_truth=field)
+    inverted = jacreg.register(reference, 255 - matching, settings, ground_truth=field)
+    assert same.metrics["epe_ratio"] < 0.3
+    np.testing.assert_allclose(inverted.final, same.final, atol=1e-2)

@@ -437,11 +437,41 @@ class NormalizedGradientField(Objective):
         return (None if direction_only else cost), factor_a, factor_b
 
 
+def relative_eps(raw_x: np.ndarray, raw_y: np.ndarray, fraction: float) -> float:
+    """``fraction`` times the image's mean gradient norm: an edge eps that scales with contrast."""
+    mean_norm = float(np.mean(np.sqrt(raw_x * raw_x + raw_y * raw_y), dtype=np.float64))
+    return fraction * max(mean_norm, 1e-12)  # a constant image: no edges, any eps > 0
+
+
+class ContrastInvariantGradientField(NormalizedGradientField):
+    """NGF with each image's eps relative to its own mean gradient norm (``ngf-relative``).
+
+    ``optimize.edge_eps`` is then a fraction (issue 14's sketch: 0.2), and the
+    edge-normalised gradient of ``a M + b`` is ``sign(a)`` times that of ``M``;
+    the NGF cost being sign-invariant, the cost of ``(R, a M + b)`` is that of
+    ``(R, M)`` for every ``a != 0``: two contrasts of one scene cost the same.
+    The relative eps needs no conversion at downsampled levels (it follows the
+    level's own gradients).
+    """
+
+    def gradient(self, raw_x, raw_y, config):
+        return edge_normalize(raw_x, raw_y, relative_eps(raw_x, raw_y, config.edge_eps))
+
+    def gradient_scale(self, raw_x, raw_y, config):
+        eps = relative_eps(raw_x, raw_y, config.edge_eps)
+        return np.sqrt(raw_x * raw_x + raw_y * raw_y + eps ** 2)
+
+    def at_level(self, config, factor):
+        converted = super().at_level(config, factor)
+        return converted if factor == 1 else replace(converted, edge_eps=config.edge_eps)
+
+
 #: The objectives by their config name (``optimize.objective``).
 OBJECTIVES: dict[str, Objective] = {
     "determinant": Determinant(),
     "normalized-determinant": NormalizedDeterminant(),
     "ngf": NormalizedGradientField(),
+    "ngf-relative": ContrastInvariantGradientField(),
 }
 
 #: Objectives that are a (signed) determinant; their nullset decomposes the image.
