@@ -159,7 +159,7 @@ class OptimizeConfig(_Section):
         "NCC^2 (ANTs CC) or mutual information (Mattes); ncc and mi work across modalities.",
     )
     ncc_radius: int = Field(2, ge=1, le=50, description="Window radius (px) of similarity: ncc.")
-    mi_bins: int = Field(32, ge=4, le=256, description="Histogram bins per image (similarity mi).")
+    mi_bins: int = Field(16, ge=4, le=256, description="Histogram bins per image (similarity mi).")
     max_displacement: float = Field(
         0.25, ge=0, le=10,
         description="Nodes travel at most this fraction of the image side (0 = no bound).",

@@ -76,7 +76,7 @@ class StepSettings:
     keep_inside: bool = True
     similarity: str = "ssd"
     ncc_radius: int = 2
-    mi_bins: int = 32
+    mi_bins: int = 16
     max_displacement: float = 0.25
 
     @classmethod

@@ -160,7 +160,7 @@ class MutualInformation(Similarity):
     """``optimize.similarity: mi``: the histogram has ``optimize.mi_bins`` bins per image."""
 
     def prepare(self, reference, matching, config):
-        return MutualInformationState(reference, matching, int(getattr(config, "mi_bins", 32)))
+        return MutualInformationState(reference, matching, int(getattr(config, "mi_bins", 16)))
 
 
 # ---------------------------------------------------------------------------
