@@ -1,5 +1,7 @@
 """The fixes of the thesis's failure modes (METHOD section 9) and the chosen defaults."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -58,8 +60,12 @@ def test_adaptive_step_shrinks_reversing_nodes():
     np.testing.assert_allclose(out[0], [0.2, 0.45, 0.4])
 
 
+# the multi-modal pairs (another contrast) are not registered by the defaults' SSD term:
+# README "Multi-modal registration"; tests/test_similarity.py covers them
+MULTI_MODAL = {e["pair"] for e in json.loads((SAMPLES / "manifest.json").read_text())
+               if e.get("modality") == "multi"}
 GROUND_TRUTH = sorted(p.parent for p in SAMPLES.glob("*/*/field.npy")
-                      if p.parts[-3] in {"32", "64", "128"})
+                      if p.parts[-3] in {"32", "64", "128"} and p.parts[-2] not in MULTI_MODAL)
 
 
 @pytest.mark.parametrize("folder", GROUND_TRUTH, ids=lambda p: f"{p.parts[-2]}-{p.parts[-1]}")
