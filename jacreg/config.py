@@ -123,9 +123,11 @@ class OptimizeConfig(_Section):
         THESIS_DAMPING, ge=0, le=1e6,
         description="d_ref of w_d = min(|d|/d_ref, 1); 0 disables damping."
     )
-    objective: Literal["determinant", "normalized-determinant", "ngf"] = Field(
+    objective: Literal["determinant", "normalized-determinant", "ngf", "ngf-relative"] = Field(
         "ngf",
-        description="Cost per node: det, det of edge-normalised gradients, or NGF 1 - cos^2.",
+        description="Cost per node: det, det of edge-normalised gradients, or NGF 1 - cos^2 "
+        "(ngf-relative: edge_eps a fraction of each image's mean gradient norm, so "
+        "contrast-invariant).",
     )
     edge_eps: float = Field(
         0.1, ge=1e-6, le=1e3, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
@@ -156,6 +158,17 @@ class OptimizeConfig(_Section):
         "replicate",
         description="What the reference's fields read outside the image: the border's values, "
         "or zero (the thesis preset: a node that leaves the image stops).",
+    )
+    similarity: Literal["ssd", "ncc", "mi"] = Field(
+        "ssd",
+        description="Intensity term weighted by intensity_weight: SSD (R(p) - M_k)^2, local "
+        "NCC^2 (ANTs CC) or mutual information (Mattes); ncc and mi work across modalities.",
+    )
+    ncc_radius: int = Field(2, ge=1, le=50, description="Window radius (px) of similarity: ncc.")
+    mi_bins: int = Field(16, ge=4, le=256, description="Histogram bins per image (similarity mi).")
+    max_displacement: float = Field(
+        0.25, ge=0, le=10,
+        description="Nodes travel at most this fraction of the image side (0 = no bound).",
     )
 
 
@@ -229,6 +242,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "gradient": "forward",
             "keep_inside": False,
             "outside": "zero",
+            "max_displacement": 0.0,
             "regularization": {
                 "kind": "neighbour-average",
                 "weight": 1.0,

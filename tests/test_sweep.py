@@ -304,7 +304,7 @@ def test_callback_counts_every_grid_point_and_the_failures(tmp_path, monkeypatch
 
 def test_diverged_points_are_one_line_and_a_summary_column(tmp_path, monkeypatch):
     # every run counts as diverged: its own warning stays out of the sweep's stderr
-    monkeypatch.setattr("jacreg.result.DIVERGED_NCC", -2.0)
+    monkeypatch.setattr("jacreg.result.DIVERGED_MI", -10.0)
     config = write_config(tmp_path / "config", {"optimize.step": [0.5, 0.25]})
     result = CliRunner().invoke(main, ["sweep", str(config), "-o", str(tmp_path / "out"),
                                        "-j", "1", "-q"])
