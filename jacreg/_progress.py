@@ -55,7 +55,8 @@ def _draw(bar, event: Event) -> None:
 
 
 @contextlib.contextmanager
-def sweep_bar(forward: Callable | None = None) -> Iterator[Callable]:
+def sweep_bar(forward: Callable | None = None, desc: str = "sweep",
+              unit: str = "run") -> Iterator[Callable]:
     """A callback drawing a sweep's bar over grid points (closed on leaving), then ``forward``."""
     from tqdm import tqdm
 
@@ -64,7 +65,7 @@ def sweep_bar(forward: Callable | None = None) -> Iterator[Callable]:
         def report(progress) -> None:
             nonlocal bar
             if bar is None:
-                bar = tqdm(total=progress.total, initial=progress.done, desc="sweep", unit="run",
+                bar = tqdm(total=progress.total, initial=progress.done, desc=desc, unit=unit,
                            file=sys.stderr, dynamic_ncols=True)
             else:
                 bar.set_postfix(failed=progress.failed, refresh=False)

@@ -1,8 +1,8 @@
-"""Command line: ``jacreg run``, ``validate``, ``sweep``, ``export``, ``apply``.
+"""Command line: ``jacreg run``, ``validate``, ``sweep``, ``batch``, ``export``, ``apply``.
 
 The commands only parse options and call library functions; every error a
-user can cause comes out as one line on stderr with exit status 2. ``run`` and
-``sweep`` treat SIGTERM (``timeout``, a batch scheduler, ``docker stop``) like
+user can cause comes out as one line on stderr with exit status 2. ``run``,
+``sweep`` and ``batch`` treat SIGTERM (``timeout``, a batch scheduler, ``docker stop``) like
 Ctrl-C: the library cleans up, and the command exits with status 143.
 """
 
@@ -216,6 +216,33 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
                    "montage.png", err=True)
     if result.failed:  # said even with -q: a sweep is not done while a point has failed
         _fail(f"{len(result.failed)} of {len(result.rows)} grid points failed; "
+              f"see {result.folder / 'summary.csv'}", 1)
+
+
+@main.command(short_help="Register many matching images (list, glob, TIFF stack) to one.")
+@config_argument
+@output_option
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
+              help="Frames run at once (default: the number of cores); with batch.reference: "
+                   "previous the pairs run in parallel too, composed at the end.")
+@click.option("--scheduler", metavar="ADDRESS", default=None,
+              help="Send the runs to a Dask distributed scheduler, e.g. tcp://host:8786.")
+@force_option
+@quiet_option
+@reported("finished frames are kept; rerun the same command to resume")
+def batch(config: Path, output: Path | None, jobs: int | None, scheduler: str | None,
+          force: bool, quiet: bool) -> None:
+    """Register every matching image of CONFIG; write runs, summary.csv, registered.tif."""
+    from .batch import run_batch
+
+    result = run_batch(config, output, jobs=jobs, scheduler=scheduler, force=force,
+                       progress=not quiet)
+    if not quiet:
+        click.echo(f"{result.folder}: {len(result.rows)} images ({len(result.ran)} run now, "
+                   f"{len(result.reused)} reused, {len(result.failed)} failed); summary.csv, "
+                   "registered.tif", err=True)
+    if result.failed:  # said even with -q
+        _fail(f"{len(result.failed)} of {len(result.rows)} images failed; "
               f"see {result.folder / 'summary.csv'}", 1)
 
 

@@ -194,6 +194,15 @@ class RunConfig(_Section):
     output: OutputConfig = Field(default_factory=OutputConfig)
 
 
+class BatchConfig(_Section):
+    """The ``batch:`` section of a ``jacreg batch`` config (not a key of a single run)."""
+
+    reference: Literal["fixed", "previous"] = Field(
+        "fixed", description="fixed: every frame to `reference`; previous: frame k to frame "
+        "k-1 (the first to `reference`), the fields composed back to `reference`."
+    )
+
+
 #: Settings layered under a config file by ``preset:``.
 PRESETS: dict[str, dict[str, Any]] = {
     # The thesis's chapter-5 settings: ITK's relative Perona-Malik conductance 0.2
@@ -487,6 +496,9 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConf
     if "sweep" in raw:
         raise ConfigError(f"{path} is a sweep config (it has a 'sweep:' section); run it with "
                           f"'jacreg sweep {path}'")
+    if "batch" in raw:
+        raise ConfigError(f"{path} is a batch config (it has a 'batch:' section); run it with "
+                          f"'jacreg batch {path}'")
     return resolve(raw, overrides, base_dir=path.parent.resolve())
 
 

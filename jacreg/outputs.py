@@ -2,8 +2,8 @@
 
 Rules (the README's "Output folder safety"):
 
-- Every folder jacreg writes carries a stamp file ``.jacreg`` (JSON: ``kind`` ``"run"`` or
-  ``"sweep"``, ``jacreg_version``, ``created``).
+- Every folder jacreg writes carries a stamp file ``.jacreg`` (JSON: ``kind`` ``"run"``,
+  ``"sweep"`` or ``"batch"``, ``jacreg_version``, ``created``).
 - ``force`` replaces (a run) or reruns into (a sweep) only a stamped folder of the same kind
   that holds nothing but names jacreg writes there; an empty folder is used without ``force``.
 - Never, ``force`` or not: the current folder or an ancestor of it, the home folder or an
@@ -55,6 +55,12 @@ RUN_NAME_PATTERNS = (re.compile(r"[a-z_]+_display\.png"),)
 SWEEP_FILES = frozenset({STAMP, "sweep.yaml", "summary.csv", "index.html"})
 SWEEP_FILE_PATTERNS = (re.compile(r"montage.*\.png"),
                        re.compile(r"\.(sweep\.yaml|summary\.csv|jacreg)\.\d+\.tmp"))
+#: Files ``jacreg batch`` writes at the top of a batch folder (besides run folders, errors/,
+#: frames/ of the pages of a TIFF stack).
+BATCH_FILES = frozenset({STAMP, "batch.yaml", "summary.csv", "index.html", "registered.tif",
+                         "fields.npy"})
+BATCH_FILE_PATTERNS = (re.compile(r"\.(batch\.yaml|summary\.csv|registered\.tif|fields\.npy"
+                                  r"|jacreg)\.\d+\.tmp(\.\w+)?"),)
 #: Hidden entries jacreg makes next to an output folder: staging folders and lock files.
 HIDDEN = re.compile(r"\..+\.(?:(?:partial|old)-[A-Za-z0-9.-]+-\d+-\w+|jacreg-lock)")
 #: OS errors that say the chosen folder cannot be used (the user's to change: exit 2).
@@ -153,6 +159,21 @@ def _is_sweep_entry(entry: Path) -> bool:
     return stamp_kind(entry) == "run"
 
 
+def _is_batch_entry(entry: Path) -> bool:
+    name = entry.name
+    if name in BATCH_FILES or any(p.fullmatch(name) for p in BATCH_FILE_PATTERNS):
+        return entry.is_file() and not entry.is_symlink()
+    if name == "frames" and entry.is_dir() and not entry.is_symlink():
+        return all(e.suffix == ".tif" and e.is_file() for e in entry.iterdir())
+    if HIDDEN.fullmatch(name):
+        return True
+    if not entry.is_dir() or entry.is_symlink():
+        return False
+    if name == "errors":
+        return all(e.suffix == ".txt" and e.is_file() for e in entry.iterdir())
+    return stamp_kind(entry) == "run"
+
+
 def foreign_entry(folder: Path, kind: str) -> str | None:
     """The first entry (sorted) of ``folder`` that jacreg does not write into a ``kind`` folder."""
     for entry in sorted(folder.iterdir()):
@@ -160,6 +181,8 @@ def foreign_entry(folder: Path, kind: str) -> str | None:
             named = entry.name in RUN_NAMES or any(p.fullmatch(entry.name)
                                                    for p in RUN_NAME_PATTERNS)
             mine = named and entry.is_file() and not entry.is_symlink()
+        elif kind == "batch":
+            mine = _is_batch_entry(entry)
         else:
             mine = _is_sweep_entry(entry)
         if not mine:
