@@ -173,6 +173,9 @@ def validate(config: Path, overrides: tuple[str, ...]) -> None:
     Checks that the images (and ground truth) it names exist. For a sweep
     config, every grid point is resolved and checked, and the run part printed.
     """
+    if "batch" in load_yaml(config):
+        _validate_batch(config)
+        return
     if "sweep" not in load_yaml(config):
         resolved = load_config(config, list(overrides))
         check_input_files(resolved.reference, resolved.matching, resolved.ground_truth)
@@ -191,6 +194,25 @@ def validate(config: Path, overrides: tuple[str, ...]) -> None:
             raise type(exc)(f"grid point {point.run_id}: {exc}") from None
     click.echo(dump_yaml(resolve(sweep.run, list(overrides), base_dir=sweep.base_dir)), nl=False)
     click.echo(f"# sweep: {len(points)} grid point(s) over {', '.join(sweep.keys)}, each valid")
+
+
+def _validate_batch(config: Path) -> None:
+    """``validate`` of a batch config: every frame's run resolved and its images checked."""
+    from .batch import frame_configs, load_batch, run_ids
+
+    batch = load_batch(config)
+    configs = frame_configs(batch, Path("frames"))
+    for run_id, frame_config, frame in zip(run_ids(batch), configs, batch.frames, strict=True):
+        try:
+            if isinstance(frame_config, UsageError):
+                raise frame_config
+            # a frame's reference is `reference` or an earlier frame, each checked as itself
+            check_input_files(configs[0]["reference"], frame, frame_config["ground_truth"])
+        except UsageError as exc:
+            raise type(exc)(f"frame {run_id}: {exc}") from None
+    first = configs[0]
+    click.echo(dump_yaml(resolve({**first, "matching": batch.frames[0]})), nl=False)
+    click.echo(f"# batch: {len(configs)} frame(s), reference: {batch.reference}, each valid")
 
 
 @main.command()

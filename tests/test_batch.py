@@ -209,3 +209,15 @@ def test_interrupt_keeps_finished_frames_and_writes_no_stack(tmp_path, monkeypat
     monkeypatch.setattr(execution, "run_point", real)
     resumed = run_batch(config, out, jobs=1, progress=False)
     assert resumed.reused == ["000-f0"] and resumed.ran == ["001-f1", "002-f2"]
+
+
+def test_validate_checks_every_frame(tmp_path):
+    write_frames(tmp_path / "frames", [0.0, 1.0])
+    config = write_config(tmp_path, ["frames/f0.png", "frames/f1.png"],
+                          batch={"reference": "previous"})
+    outcome = CliRunner().invoke(main, ["validate", str(config)])
+    assert outcome.exit_code == 0, outcome.output
+    assert "# batch: 2 frame(s), reference: previous, each valid" in outcome.output
+    config = write_config(tmp_path, ["frames/f0.png", "frames/gone.png"], batch={})
+    outcome = CliRunner().invoke(main, ["validate", str(config)])
+    assert outcome.exit_code == 2 and "frame 001-gone" in outcome.output

@@ -145,11 +145,13 @@ def run_batch(
             folder.parent.mkdir(parents=True, exist_ok=True)
             with folder_lock(folder):
                 prepare_folder(folder, batch, force, inputs)
-                return _batch_locked(batch, folder.absolute(), force, progress, callback,
-                                     lambda tasks: _runner(tasks, jobs, client))
+                result = _batch_locked(batch, folder.absolute(), force, progress, callback,
+                                       lambda tasks: _runner(tasks, jobs, client))
     finally:
         if client is not None:
             client.close()
+    result.folder = folder  # as given, like the sweep's
+    return result
 
 
 def _batch_locked(batch: Batch, folder: Path, force: bool, progress: bool, callback,
