@@ -496,9 +496,9 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> RunConf
     if "sweep" in raw:
         raise ConfigError(f"{path} is a sweep config (it has a 'sweep:' section); run it with "
                           f"'jacreg sweep {path}'")
-    if "batch" in raw:
-        raise ConfigError(f"{path} is a batch config (it has a 'batch:' section); run it with "
-                          f"'jacreg batch {path}'")
+    if "batch" in raw or isinstance(raw.get("matching"), list):
+        raise ConfigError(f"{path} is a batch config (a 'batch:' section or a list of matching "
+                          f"images); run it with 'jacreg batch {path}'")
     return resolve(raw, overrides, base_dir=path.parent.resolve())
 
 

@@ -221,3 +221,15 @@ def test_validate_checks_every_frame(tmp_path):
     config = write_config(tmp_path, ["frames/f0.png", "frames/gone.png"], batch={})
     outcome = CliRunner().invoke(main, ["validate", str(config)])
     assert outcome.exit_code == 2 and "frame 001-gone" in outcome.output
+
+
+def test_batch_errors_name_the_key(tmp_path):
+    write_frames(tmp_path / "frames", [0.0])
+    config = write_config(tmp_path, "frames/*.png", batch={"referense": "fixed"})
+    outcome = CliRunner().invoke(main, ["batch", str(config), "-o", str(tmp_path / "o")])
+    assert outcome.exit_code == 2
+    assert "unknown config key 'batch.referense' (did you mean 'batch.reference'?)" \
+        in outcome.output
+    config = write_config(tmp_path, ["frames/f0.png"])
+    outcome = CliRunner().invoke(main, ["run", str(config)])
+    assert outcome.exit_code == 2 and "jacreg batch" in outcome.output

@@ -61,13 +61,15 @@ def prepare_folder(folder: Path, batch: Batch, force: bool, inputs: Sequence[str
     if folder.is_dir() and any(folder.iterdir()):
         _refuse_existing(folder, batch, force)
     folder.mkdir(parents=True, exist_ok=True)
-    if stamp_kind(folder) != "batch":
+    if stamp_kind(folder) == "batch":
+        # what a finished batch writes last must not outlive a rerun that stops early
+        # (removed only from a folder stamped as a batch: then jacreg wrote them)
+        for name in ("registered.tif", "fields.npy"):
+            (folder / name).unlink(missing_ok=True)
+    else:
         write_stamp(folder, "batch")
     _write_atomic(folder / "batch.yaml",
                   yaml.safe_dump(batch.raw, sort_keys=False, allow_unicode=True))
-    # what a finished batch writes last must not outlive a rerun that stops early
-    for name in ("registered.tif", "fields.npy"):
-        (folder / name).unlink(missing_ok=True)
     _write_pages(batch, folder)
 
 

@@ -10,8 +10,9 @@ from typing import Any
 
 import cv2
 import numpy as np
+from pydantic import ValidationError
 
-from ..config import BatchConfig, load_yaml, resolve, to_dict
+from ..config import BatchConfig, check_keys, load_yaml, resolve, to_dict
 from ..errors import ConfigError, ImageError
 
 GLOB_CHARACTERS = frozenset("*?[")
@@ -105,10 +106,14 @@ def load_batch(path: str | Path) -> Batch:
     section = raw.get("batch") or {}
     if not isinstance(section, dict):
         raise ConfigError("config key 'batch': give a mapping, e.g. {reference: previous}")
+    check_keys(section, BatchConfig, "batch.")  # unknown keys, with a suggestion
     try:
         batch_config = BatchConfig.model_validate(section)
-    except ValueError as exc:
-        raise ConfigError(f"config key 'batch': {' '.join(str(exc).split())}") from None
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        where = ".".join(str(part) for part in error["loc"])
+        raise ConfigError(f"config key 'batch.{where}': {error['msg']} "
+                          f"(got {error.get('input')!r})") from None
     if "matching" not in raw:
         raise ConfigError("config key 'matching' is required (images, a glob or a TIFF stack)")
     base = path.parent.resolve()
