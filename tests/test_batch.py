@@ -233,3 +233,7 @@ def test_batch_errors_name_the_key(tmp_path):
     config = write_config(tmp_path, ["frames/f0.png"])
     outcome = CliRunner().invoke(main, ["run", str(config)])
     assert outcome.exit_code == 2 and "jacreg batch" in outcome.output
+    config.write_text(yaml.safe_dump({"matching": "frames/*.png"}), encoding="utf-8")
+    outcome = CliRunner().invoke(main, ["batch", str(config), "-o", str(tmp_path / "o")])
+    assert outcome.exit_code == 2 and "'reference' is required" in outcome.output
+    assert not (tmp_path / "o").exists()

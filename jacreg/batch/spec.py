@@ -114,6 +114,9 @@ def load_batch(path: str | Path) -> Batch:
         where = ".".join(str(part) for part in error["loc"])
         raise ConfigError(f"config key 'batch.{where}': {error['msg']} "
                           f"(got {error.get('input')!r})") from None
+    if not raw.get("reference"):
+        raise ConfigError("config key 'reference' is required (the image the frames are "
+                          "registered to; with batch.reference: previous, the first frame's)")
     if "matching" not in raw:
         raise ConfigError("config key 'matching' is required (images, a glob or a TIFF stack)")
     base = path.parent.resolve()
