@@ -1,8 +1,8 @@
-"""Command line: ``jacreg run``, ``validate``, ``sweep``, ``export``, ``apply``.
+"""Command line: ``jacreg run``, ``validate``, ``sweep``, ``batch``, ``export``, ``apply``.
 
 The commands only parse options and call library functions; every error a
-user can cause comes out as one line on stderr with exit status 2. ``run`` and
-``sweep`` treat SIGTERM (``timeout``, a batch scheduler, ``docker stop``) like
+user can cause comes out as one line on stderr with exit status 2. ``run``,
+``sweep`` and ``batch`` treat SIGTERM (``timeout``, a batch scheduler, ``docker stop``) like
 Ctrl-C: the library cleans up, and the command exits with status 143.
 """
 
@@ -173,6 +173,9 @@ def validate(config: Path, overrides: tuple[str, ...]) -> None:
     Checks that the images (and ground truth) it names exist. For a sweep
     config, every grid point is resolved and checked, and the run part printed.
     """
+    if "batch" in load_yaml(config):
+        _validate_batch(config)
+        return
     if "sweep" not in load_yaml(config):
         resolved = load_config(config, list(overrides))
         check_input_files(resolved.reference, resolved.matching, resolved.ground_truth)
@@ -191,6 +194,25 @@ def validate(config: Path, overrides: tuple[str, ...]) -> None:
             raise type(exc)(f"grid point {point.run_id}: {exc}") from None
     click.echo(dump_yaml(resolve(sweep.run, list(overrides), base_dir=sweep.base_dir)), nl=False)
     click.echo(f"# sweep: {len(points)} grid point(s) over {', '.join(sweep.keys)}, each valid")
+
+
+def _validate_batch(config: Path) -> None:
+    """``validate`` of a batch config: every frame's run resolved and its images checked."""
+    from .batch import frame_configs, load_batch, run_ids
+
+    batch = load_batch(config)
+    configs = frame_configs(batch, Path("frames"))
+    for run_id, frame_config, frame in zip(run_ids(batch), configs, batch.frames, strict=True):
+        try:
+            if isinstance(frame_config, UsageError):
+                raise frame_config
+            # a frame's reference is `reference` or an earlier frame, each checked as itself
+            check_input_files(configs[0]["reference"], frame, frame_config["ground_truth"])
+        except UsageError as exc:
+            raise type(exc)(f"frame {run_id}: {exc}") from None
+    first = configs[0]
+    click.echo(dump_yaml(resolve({**first, "matching": batch.frames[0]})), nl=False)
+    click.echo(f"# batch: {len(configs)} frame(s), reference: {batch.reference}, each valid")
 
 
 @main.command()
@@ -221,6 +243,33 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
                    f"{diverged[0]}", err=True)
     if result.failed:  # said even with -q: a sweep is not done while a point has failed
         _fail(f"{len(result.failed)} of {len(result.rows)} grid points failed; "
+              f"see {result.folder / 'summary.csv'}", 1)
+
+
+@main.command(short_help="Register many matching images (list, glob, TIFF stack) to one.")
+@config_argument
+@output_option
+@click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
+              help="Frames run at once (default: the number of cores); with batch.reference: "
+                   "previous the pairs run in parallel too, composed at the end.")
+@click.option("--scheduler", metavar="ADDRESS", default=None,
+              help="Send the runs to a Dask distributed scheduler, e.g. tcp://host:8786.")
+@force_option
+@quiet_option
+@reported("finished frames are kept; rerun the same command to resume")
+def batch(config: Path, output: Path | None, jobs: int | None, scheduler: str | None,
+          force: bool, quiet: bool) -> None:
+    """Register every matching image of CONFIG; write runs, summary.csv, registered.tif."""
+    from .batch import run_batch
+
+    result = run_batch(config, output, jobs=jobs, scheduler=scheduler, force=force,
+                       progress=not quiet)
+    if not quiet:
+        click.echo(f"{result.folder}: {len(result.rows)} images ({len(result.ran)} run now, "
+                   f"{len(result.reused)} reused, {len(result.failed)} failed); summary.csv, "
+                   "registered.tif", err=True)
+    if result.failed:  # said even with -q
+        _fail(f"{len(result.failed)} of {len(result.rows)} images failed; "
               f"see {result.folder / 'summary.csv'}", 1)
 
 
