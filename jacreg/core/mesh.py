@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from . import kernels
 from .sampling import as_complex, as_vectors, row_bands
 
 #: Intensity of reference pixels that no deformed triangle covers.
@@ -264,6 +265,19 @@ def _distinct(parts: list[np.ndarray], scratch: np.ndarray) -> np.ndarray:
     return found
 
 
+def _first_check(positions: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``(ok_upper, ok_lower, flip_upper, flip_lower)`` per cell: positive before, flipped after."""
+    if kernels.available() and min(positions.shape[:2]) > 1:
+        cells = (positions.shape[0] - 1, positions.shape[1] - 1)
+        flags = [np.empty(cells, bool) for _ in range(4)]
+        kernels.fold_check_kernel(np.ascontiguousarray(positions, dtype=np.float32),
+                                  np.ascontiguousarray(velocity, dtype=np.float32), *flags)
+        return tuple(flags)
+    ok_upper, ok_lower = (area > 0 for area in triangle_areas(positions))
+    upper, lower = triangle_areas(positions + velocity)
+    return ok_upper, ok_lower, ok_upper & (upper <= 0), ok_lower & (lower <= 0)
+
+
 def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     """Shorten the steps that would flip a mesh triangle (METHOD section 3).
 
@@ -276,9 +290,10 @@ def fold_guard(positions: np.ndarray, velocity: np.ndarray) -> np.ndarray:
     """
     shape = positions.shape[:2]
     h, w = shape
-    ok_upper, ok_lower = (area > 0 for area in triangle_areas(positions))
-    upper, lower = triangle_areas(positions + velocity)
-    offenders = _nodes_of(ok_upper & (upper <= 0), ok_lower & (lower <= 0), shape)
+    ok_upper, ok_lower, flip_upper, flip_lower = _first_check(positions, velocity)
+    if not (flip_upper.any() or flip_lower.any()):
+        return velocity
+    offenders = _nodes_of(flip_upper, flip_lower, shape)
     if not offenders.any():
         return velocity
     start = as_complex(np.ascontiguousarray(positions, dtype=np.float32)).ravel()

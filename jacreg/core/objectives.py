@@ -24,6 +24,7 @@ from functools import cached_property
 
 import numpy as np
 
+from . import kernels
 from .sampling import as_vectors, edge_normalize, image_gradient, row_bands, sample
 from .settings import StepSettings
 
@@ -81,6 +82,8 @@ class Evaluation:
     cost: np.ndarray | None  # per-node cost (|d| for the determinant objectives)
     direction: np.ndarray  # (H, W, 2) unit descent direction, 0 where undefined
     free: np.ndarray | None  # bool (H, W): nodes exempt from own motion (plateaus), or None
+    sad: float | None = None  # sum |det| when the kernel computed it (jacreg.core.kernels)
+    total_cost: float | None = None  # sum of the cost, likewise
 
 
 def objective_of(settings: StepSettings) -> Objective:
@@ -163,6 +166,8 @@ def evaluate(
     """
     shape = positions.shape[:2]
     positions = np.ascontiguousarray(positions, dtype=np.float32)
+    if kernels.available() and kernels.objective_code(objective_of(config)) >= 0:
+        return _evaluate_compiled(fields, nodes, positions, config, direction_only)
     direction = np.empty((*shape, 2), dtype=np.float32)
     det = cost = free = None
     for rows in row_bands(shape):
@@ -179,6 +184,45 @@ def evaluate(
             free = np.zeros(shape, bool) if free is None else free
             free[rows] = part.free
     return Evaluation(det=det, cost=cost, direction=direction, free=free)
+
+
+def kernel_arguments(fields: ReferenceFields, nodes: NodeFeatures, config: StepSettings
+                     ) -> tuple:
+    """The leading arguments of the compiled evaluations (:mod:`jacreg.core.kernels`).
+
+    The fields and node arrays flattened (views), then the mesh's ``(H, W)``.
+    """
+    def flat(array: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(array, dtype=np.float32).reshape(-1)
+
+    return (flat(fields.values), flat(fields.derivatives), flat(nodes.m_x), flat(nodes.m_y),
+            flat(nodes.value), flat(nodes.grad_norm), *fields.values.shape[:2])
+
+
+def kernel_settings(config: StepSettings) -> tuple[int, np.float32, np.float32]:
+    """``(objective code, intensity weight, plateau threshold)`` of the compiled evaluations."""
+    return (kernels.objective_code(objective_of(config)), np.float32(config.intensity_weight),
+            np.float32(config.plateau_threshold))
+
+
+def _evaluate_compiled(fields: ReferenceFields, nodes: NodeFeatures, positions: np.ndarray,
+                       config: StepSettings, direction_only: bool) -> Evaluation:
+    """:func:`evaluate` in one fused pass (:func:`jacreg.core.kernels.evaluate_kernel`)."""
+    shape = positions.shape[:2]
+    direction = np.empty((*shape, 2), np.float32)
+    det, cost = np.empty(shape, np.float32), np.empty(shape, np.float32)
+    free = np.empty(shape, bool)
+    row_sad, row_cost = np.empty(shape[0]), np.empty(shape[0])
+    kernels.evaluate_kernel(*kernel_arguments(fields, nodes, config), positions.reshape(-1),
+                            *kernel_settings(config), direction.reshape(-1), det.reshape(-1),
+                            cost.reshape(-1), free.reshape(-1), row_sad, row_cost)
+    signed = objective_of(config).signed
+    return Evaluation(
+        det=None if direction_only and not signed else det,
+        cost=None if direction_only else cost,
+        direction=direction,
+        free=free if config.plateau_threshold > 0 else None,
+        sad=float(row_sad.sum()), total_cost=float(row_cost.sum()))
 
 
 #: Relative rounding error of the float32 determinant G_y m_x - G_x m_y (a few ulps of |G||m|).

@@ -22,11 +22,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import RunError
+from . import kernels
 from .couplings import coupling_of
 from .mesh import fold_guard, shift_by_identity
 from .nullset import Decomposition, count_crossings, decompose
 from .nullset import count_regions as region_count
-from .objectives import Evaluation, NodeFeatures, ReferenceFields, evaluate, evaluate_rows
+from .objectives import (
+    Evaluation,
+    NodeFeatures,
+    ReferenceFields,
+    evaluate,
+    evaluate_rows,
+    kernel_arguments,
+    kernel_settings,
+)
 from .regularizers import clip_inside, regularizer_of, smooth_field
 from .sampling import as_complex, as_vectors, row_bands
 from .settings import StepSettings, StopSettings
@@ -63,6 +72,15 @@ def gradient_step(
         weight[current.free] = 0.0
     weight *= np.float32(1.0 / 6.0)
     step = np.empty((*shape, 2), dtype=np.float32)
+    code, intensity, plateau = kernel_settings(config)
+    if kernels.available() and code >= 0:  # the four evaluations fused per node
+        uniform = lengths is None
+        per_node = weight if uniform else np.ascontiguousarray(lengths, dtype=np.float32)
+        kernels.rk4_kernel(*kernel_arguments(fields, nodes, config), positions.reshape(-1),
+                           np.ascontiguousarray(current.direction, np.float32).reshape(-1),
+                           weight.reshape(-1), per_node.reshape(-1), uniform,
+                           np.float32(config.step), code, intensity, plateau, step.reshape(-1))
+        return step
     # RK4 of one node needs only that node's data: run it band by band, so that the
     # stages' temporaries stay in cache and never exist for the whole mesh at once
     for rows in row_bands(shape):
@@ -173,12 +191,15 @@ def _record(iteration: int, ev: Evaluation, mean_step: float, classes: np.ndarra
             with_regions: bool) -> IterationRecord:
     regions = region_count(classes) if with_regions else 0
     abs_det = np.abs(ev.det)
+    # the compiled evaluation has summed |det| and the cost already (jacreg.core.kernels)
+    sad = ev.sad if ev.sad is not None else float(abs_det.sum(dtype=np.float64))
+    cost = ev.total_cost if ev.total_cost is not None else float(ev.cost.sum(dtype=np.float64))
     return IterationRecord(
         iteration=iteration,
-        sad=float(abs_det.sum(dtype=np.float64)),
+        sad=sad,
         md=float(np.median(ev.det)),
         mad=float(np.median(abs_det)),
-        cost=float(ev.cost.sum(dtype=np.float64)),
+        cost=cost,
         mean_step=mean_step,
         regions=regions,
         crossings=count_crossings(classes),

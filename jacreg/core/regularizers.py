@@ -16,6 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from . import kernels
 from .mesh import identity_positions
 from .nullset import OFFSETS, Decomposition, crossing_fraction
 from .objectives import Evaluation, NodeFeatures
@@ -130,6 +131,8 @@ class NeighbourAverage(NeighbourTerm):
     def term(self, step, positions, current, nodes, config, decomposition):
         reg = config.regularization
         shape = step.shape[:2]
+        if kernels.available():
+            return self._compiled_term(step, positions, current, nodes, config, decomposition)
         pos = as_complex(np.ascontiguousarray(positions, dtype=np.float32))
         carried = as_complex(np.ascontiguousarray(step, dtype=np.float32))
         padded = {"pos": _pad(pos), "carried": _pad(carried)}
@@ -145,6 +148,22 @@ class NeighbourAverage(NeighbourTerm):
                                    None if boundary is None else boundary[rows])
 
         return as_vectors(_banded_mean(padded, shape, band_mean))
+
+    @staticmethod
+    def _compiled_term(step, positions, current, nodes, config, decomposition) -> np.ndarray:
+        """:meth:`term` in one pass (:func:`jacreg.core.kernels.neighbour_average_kernel`)."""
+        reg = config.regularization
+        positions = np.ascontiguousarray(positions, dtype=np.float32)
+        empty = np.zeros((1, 1), np.float32)
+        info = _information_weight(current, nodes, config) if reg.information else empty
+        local = decomposition is not None
+        classes = decomposition.classes if local else np.zeros((1, 1), np.int8)
+        boundary = boundary_weights(decomposition, as_complex(positions)) if local else empty
+        out = np.empty((*positions.shape[:2], 2), np.float32)
+        kernels.neighbour_average_kernel(positions, np.ascontiguousarray(step, np.float32),
+                                         info, classes, boundary, bool(reg.distance),
+                                         bool(reg.information), local, out)
+        return out
 
     @staticmethod
     def _band_mean(padded: dict[str, np.ndarray], distance_on: bool, top: bool, bottom: bool,
