@@ -169,3 +169,23 @@ def test_a_cycle_equals_the_numpy_path(monkeypatch, mode, intensity, median, wor
     gap = np.abs(fast.positions - slow.positions).max(axis=-1)
     assert np.median(gap) < median and gap.max() < worst
     assert fast.records[-1].cost == pytest.approx(slow.records[-1].cost, rel=1e-4)
+
+
+def test_level_choice_scales_with_the_image():
+    """Above 256 px a cycle's blur picks the same coarse mesh relative to the image."""
+    from jacreg.core.pyramid import level_factor
+    from jacreg.core.settings import MultiscaleSettings
+
+    levels = MultiscaleSettings()
+    schedule = range(64, -1, -4)  # the default linear schedule
+    for side in (64, 128, 256):  # unchanged: the blur's own width picks the level
+        assert [level_factor(b, (side, side), levels) for b in schedule] == [
+            2 if b >= 32 else 1 for b in schedule]
+    for side in (512, 1024, 2048):
+        factors = [level_factor(b, (side, side), levels) for b in schedule]
+        assert side // factors[0] == 128  # the coarsest mesh is a fixed fraction of the image
+        assert factors == sorted(factors, reverse=True) and factors[-1] == 1
+        assert sum(f == 1 for f in factors) <= 2  # full size only for the last cycles
+    assert level_factor(64, (2048, 1024), levels) == 8  # the shorter side decides
+    off = MultiscaleSettings(downsample=False)  # the thesis preset: always full size
+    assert {level_factor(b, (2048, 2048), off) for b in schedule} == {1}

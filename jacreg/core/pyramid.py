@@ -28,16 +28,32 @@ from .settings import MultiscaleSettings, StepSettings, StopSettings
 #: A coarse mesh keeps at least this many nodes along its shorter side.
 MIN_LEVEL_SIZE = 32
 
+#: Side (px) of the images the blur schedule was tuned on. Above it the level choice
+#: reads a cycle's blur as if the image were this size: a cycle's blur then selects
+#: the same fraction of the image (the same coarse mesh, relative to the image) at
+#: any size, so most cycles of a large image run on coarse meshes and only the last,
+#: least blurred ones at full size. At or below this side the levels are unchanged.
+SCALE_SIDE = 256
+
+
+def level_sigma(blur: int, shape: tuple[int, int]) -> float:
+    """The blur's width ``sqrt(B / 2)`` in px, scaled by the shorter side over :data:`SCALE_SIDE`.
+
+    Only the level choice reads it (the pair is blurred with ``B`` passes as before).
+    """
+    return float(np.sqrt(blur / 2.0) * max(1.0, min(shape) / SCALE_SIDE))
+
 
 def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettings) -> int:
     """Downsampling factor (a power of two, 1 = full size) of a cycle at blur count ``blur``.
 
-    The largest ``f`` with ``sqrt(blur / 2) / f >= downsample_sigma`` and a
-    coarse mesh of at least :data:`MIN_LEVEL_SIZE` nodes per side.
+    The largest ``f`` with ``level_sigma / f >= downsample_sigma`` and a coarse
+    mesh of at least :data:`MIN_LEVEL_SIZE` nodes per side (:func:`level_sigma`:
+    the blur's width, scaled with images larger than :data:`SCALE_SIDE`).
     """
     if not multiscale.downsample:
         return 1
-    sigma = np.sqrt(blur / 2.0)
+    sigma = level_sigma(blur, shape)
     factor = 1
     while (sigma / (2 * factor) >= multiscale.downsample_sigma
            and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
