@@ -20,6 +20,12 @@ from tests.test_hot_path import _expected, _jittered_mesh, _smooth_images
 
 pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba kernels not in use")
 
+
+@pytest.fixture(autouse=True)
+def _kernels_on_small_meshes(monkeypatch):
+    """The tests' 32 px meshes are below the kernels' size threshold: lower it."""
+    monkeypatch.setattr(kernels, "MIN_NODES", 0)
+
 OBJECTIVES = ("ngf", "normalized-determinant", "determinant")
 
 

@@ -12,11 +12,12 @@ of threads.
 
 The numpy path stays the reference and the fallback: the kernels are used
 where :func:`available` says so (numba importable, ``JACREG_KERNELS`` not set
-to ``0``), and only for the built-in objectives (:data:`OBJECTIVE_CODES`), which
-they reproduce to float32 rounding (``tests/test_kernels.py``). Scalars are
-computed in float64 and stored as float32, so a kernel's rounding error is at
-most that of the numpy path. Kernels compile on their first call (so a run
-compiles only the kernels it uses) and are cached on disk (``cache=True``).
+to ``0``, meshes of at least :data:`MIN_NODES` nodes), and only for the
+built-in objectives (:data:`OBJECTIVE_CODES`), which they reproduce to float32
+rounding (``tests/test_kernels.py``). The arithmetic is float32, as on the
+numpy path, with the operations in another order. Kernels compile on their
+first call (so a run compiles only the kernels it uses) and are cached on disk
+(``cache=True``).
 """
 
 from __future__ import annotations
@@ -38,9 +39,22 @@ OBJECTIVE_CODES = {"NormalizedGradientField": NGF,
                    "Determinant": DETERMINANT}
 
 
-def available() -> bool:
-    """Whether the compiled kernels are used (numba present, ``JACREG_KERNELS`` not ``0``)."""
-    return njit is not None and os.environ.get("JACREG_KERNELS", "1") != "0"
+#: Meshes with fewer nodes take the numpy path: there a kernel's fixed costs (waking the
+#: threads, and compiling it on a machine's first run) outweigh what fusing saves, and
+#: small runs (``make run``'s 32 px example, the samples up to 128 px) compile nothing.
+MIN_NODES = 1 << 15
+
+
+def available(nodes: int | None = None) -> bool:
+    """Whether the compiled kernels are used (for a mesh of ``nodes`` nodes).
+
+    numba must be importable, ``JACREG_KERNELS`` not ``0``, and the mesh at
+    least :data:`MIN_NODES` nodes (``JACREG_KERNELS=1`` forces them on any mesh).
+    """
+    setting = os.environ.get("JACREG_KERNELS", "")
+    if njit is None or setting == "0":
+        return False
+    return setting == "1" or nodes is None or nodes >= MIN_NODES
 
 
 def objective_code(objective) -> int:

@@ -267,7 +267,7 @@ def _distinct(parts: list[np.ndarray], scratch: np.ndarray) -> np.ndarray:
 
 def _first_check(positions: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, ...]:
     """``(ok_upper, ok_lower, flip_upper, flip_lower)`` per cell: positive before, flipped after."""
-    if kernels.available() and min(positions.shape[:2]) > 1:
+    if kernels.available(positions[..., 0].size) and min(positions.shape[:2]) > 1:
         cells = (positions.shape[0] - 1, positions.shape[1] - 1)
         flags = [np.empty(cells, bool) for _ in range(4)]
         kernels.fold_check_kernel(np.ascontiguousarray(positions, dtype=np.float32),

@@ -166,7 +166,8 @@ def evaluate(
     """
     shape = positions.shape[:2]
     positions = np.ascontiguousarray(positions, dtype=np.float32)
-    if kernels.available() and kernels.objective_code(objective_of(config)) >= 0:
+    code = kernels.objective_code(objective_of(config))
+    if kernels.available(shape[0] * shape[1]) and code >= 0:
         return _evaluate_compiled(fields, nodes, positions, config, direction_only)
     direction = np.empty((*shape, 2), dtype=np.float32)
     det = cost = free = None

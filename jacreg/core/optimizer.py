@@ -73,7 +73,7 @@ def gradient_step(
     weight *= np.float32(1.0 / 6.0)
     step = np.empty((*shape, 2), dtype=np.float32)
     code, intensity, plateau = kernel_settings(config)
-    if kernels.available() and code >= 0:  # the four evaluations fused per node
+    if kernels.available(shape[0] * shape[1]) and code >= 0:  # four evaluations fused per node
         uniform = lengths is None
         per_node = weight if uniform else np.ascontiguousarray(lengths, dtype=np.float32)
         kernels.rk4_kernel(*kernel_arguments(fields, nodes, config), positions.reshape(-1),

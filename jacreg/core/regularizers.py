@@ -131,7 +131,7 @@ class NeighbourAverage(NeighbourTerm):
     def term(self, step, positions, current, nodes, config, decomposition):
         reg = config.regularization
         shape = step.shape[:2]
-        if kernels.available():
+        if kernels.available(shape[0] * shape[1]):
             return self._compiled_term(step, positions, current, nodes, config, decomposition)
         pos = as_complex(np.ascontiguousarray(positions, dtype=np.float32))
         carried = as_complex(np.ascontiguousarray(step, dtype=np.float32))
