@@ -18,12 +18,13 @@ from jacreg.core.optimizer import gradient_step, node_velocity, run_cycle
 from jacreg.core.settings import StopSettings
 from tests.test_hot_path import _expected, _jittered_mesh, _smooth_images
 
-pytestmark = pytest.mark.skipif(not kernels.available(), reason="numba kernels not in use")
+pytestmark = pytest.mark.skipif(kernels.njit is None, reason="numba not installed")
 
 
 @pytest.fixture(autouse=True)
 def _kernels_on_small_meshes(monkeypatch):
-    """The tests' 32 px meshes are below the kernels' size threshold: lower it."""
+    """Kernels on (they are opt-in), also on the tests' meshes below their size threshold."""
+    monkeypatch.setenv("JACREG_KERNELS", "1")
     monkeypatch.setattr(kernels, "MIN_NODES", 0)
 
 OBJECTIVES = ("ngf", "normalized-determinant", "determinant")
@@ -39,7 +40,7 @@ def _both(monkeypatch, function):
     compiled = function()
     monkeypatch.setenv("JACREG_KERNELS", "0")
     reference = function()
-    monkeypatch.delenv("JACREG_KERNELS")
+    monkeypatch.setenv("JACREG_KERNELS", "1")
     return compiled, reference
 
 
@@ -125,6 +126,15 @@ def test_fold_check_equals_the_numpy_path(monkeypatch):
         velocity = rng.normal(0, sigma, positions.shape).astype(np.float32)
         fast, slow = _both(monkeypatch, lambda v=velocity: fold_guard(positions, v))
         np.testing.assert_array_equal(fast, slow)
+
+
+def test_kernels_are_opt_in_and_skip_small_meshes(monkeypatch):
+    monkeypatch.setattr(kernels, "MIN_NODES", 1 << 15)
+    assert kernels.available(1 << 15) and not kernels.available((1 << 15) - 1)
+    monkeypatch.setenv("JACREG_KERNELS", "0")
+    assert not kernels.available(1 << 20)
+    monkeypatch.delenv("JACREG_KERNELS")
+    assert kernels.available(1 << 20) == kernels.ENABLED_BY_DEFAULT
 
 
 def test_non_finite_positions_are_read_inside_the_fields():

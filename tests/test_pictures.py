@@ -252,7 +252,8 @@ def test_montage_of_a_100_point_grid_wraps_into_bounded_bands(tmp_path):
 def test_estimate_grows_with_the_pixels_and_warns_once_for_a_large_pair():
     config = as_config({})
     small, large = estimate_run((256, 256), config), estimate_run((1024, 1024), config)
-    assert large.node_iterations == 16 * small.node_iterations
+    # 16x the pixels, but above 256 px most cycles run on meshes scaled with the image
+    assert small.node_iterations < large.node_iterations < 16 * small.node_iterations
     assert small.seconds < large.seconds <= large.seconds_at_most
     assert warn_if_slow((64, 64), config) is None
     with pytest.warns(JacregNotice, match="will take about") as caught:

@@ -11,8 +11,8 @@ are added up in row order afterwards, so results do not depend on the number
 of threads.
 
 The numpy path stays the reference and the fallback: the kernels are used
-where :func:`available` says so (numba importable, ``JACREG_KERNELS`` not set
-to ``0``, meshes of at least :data:`MIN_NODES` nodes), and only for the
+where :func:`available` says so (numba importable, ``JACREG_KERNELS=1``,
+meshes of at least :data:`MIN_NODES` nodes), and only for the
 built-in objectives (:data:`OBJECTIVE_CODES`), which they reproduce to float32
 rounding (``tests/test_kernels.py``). The arithmetic is float32, as on the
 numpy path, with the operations in another order. Kernels compile on their
@@ -45,16 +45,24 @@ OBJECTIVE_CODES = {"NormalizedGradientField": NGF,
 MIN_NODES = 1 << 15
 
 
+#: Whether the kernels run when ``JACREG_KERNELS`` is not set. Off: on this project's
+#: 2-core machine, shared with other jobs, they did not beat the numpy path (one thread
+#: at par, two threads slower while the load exceeds the cores; see the README), and
+#: their float32 operation order lets long chaotic runs (the thesis preset) drift apart.
+ENABLED_BY_DEFAULT = False
+
+
 def available(nodes: int | None = None) -> bool:
     """Whether the compiled kernels are used (for a mesh of ``nodes`` nodes).
 
-    numba must be importable, ``JACREG_KERNELS`` not ``0``, and the mesh at
-    least :data:`MIN_NODES` nodes (``JACREG_KERNELS=1`` forces them on any mesh).
+    numba must be importable and ``JACREG_KERNELS=1`` set (or unset with
+    :data:`ENABLED_BY_DEFAULT`), and the mesh at least :data:`MIN_NODES` nodes;
+    ``JACREG_KERNELS=0`` keeps the numpy path.
     """
     setting = os.environ.get("JACREG_KERNELS", "")
-    if njit is None or setting == "0":
+    if njit is None or setting == "0" or (setting != "1" and not ENABLED_BY_DEFAULT):
         return False
-    return setting == "1" or nodes is None or nodes >= MIN_NODES
+    return nodes is None or nodes >= MIN_NODES
 
 
 def objective_code(objective) -> int:
