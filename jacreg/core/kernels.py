@@ -45,10 +45,11 @@ OBJECTIVE_CODES = {"NormalizedGradientField": NGF,
 MIN_NODES = 1 << 15
 
 
-#: Whether the kernels run when ``JACREG_KERNELS`` is not set. Off: on this project's
-#: 2-core machine, shared with other jobs, they did not beat the numpy path (one thread
-#: at par, two threads slower while the load exceeds the cores; see the README), and
-#: their float32 operation order lets long chaotic runs (the thesis preset) drift apart.
+#: Whether the kernels run when ``JACREG_KERNELS`` is not set. Off for now: on the idle
+#: 2-core machine two threads made an iteration at 512 px 1.3-1.6x faster than the numpy
+#: path, but while other jobs kept the load above the cores they were 1.5-2x slower (one
+#: thread at par), and their float32 operation order lets long chaotic runs (the thesis
+#: preset at 256 px) drift apart; off keeps the default results bit for bit.
 ENABLED_BY_DEFAULT = False
 
 
