@@ -18,7 +18,7 @@ from jacreg.core.optimizer import gradient_step, node_velocity, run_cycle
 from jacreg.core.settings import StopSettings
 from tests.test_hot_path import _expected, _jittered_mesh, _smooth_images
 
-pytestmark = pytest.mark.skipif(kernels.njit is None, reason="numba not installed")
+pytestmark = pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not installed")
 
 
 @pytest.fixture(autouse=True)
