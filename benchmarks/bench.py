@@ -89,6 +89,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
 #: Settings of the speed runs: one cycle at blur 2 and exactly ``stop.max_iterations``.
 SPEED_OVERRIDES: dict[str, Any] = {
     "multiscale.enabled": False,
+    # every node at full size: above 256 px the scaled pyramid would run this blurred cycle on
+    # a downsampled mesh, and the node-updates per second would count nodes that never ran
+    "multiscale.downsample": False,
     "preprocess.blur.count": 2,
     "stop.patience": 1_000_000,
     "stop.tol": 0.0,
@@ -711,12 +714,25 @@ def quality_section(data: dict[str, Any]) -> list[str]:
              f"`{data['csv_name']}`.", "", "Variants (overrides of `jacreg.register`):", ""]
     lines += table(["variant", "overrides"],
                    [[n, f"`{json.dumps(o)}`"] for n, o in VARIANTS.items()])
-    lines += ["", "### Summary per variant", ""]
+    for title, summary in (("mono-modal pairs (the table of record)", data["summary"]),
+                           ("multi-modal pairs", data.get("summary_multi") or [])):
+        if summary and any(item["runs"] for item in summary):
+            lines += ["", f"### Summary per variant, {title}", ""]
+            lines += summary_table(summary, sizes)
+            lines += ["", *verdict(summary), ""]
+    lines += ["### EPE ratio per sample", "", "Lowest of each row in bold.", ""]
+    lines += per_sample_matrix(data["rows"], data["entries"])
+    lines += ["", "<details><summary>Every run</summary>", ""]
+    return _rest_of_quality(lines, data)
+
+
+def summary_table(summary: list[dict[str, Any]], sizes: tuple[int, ...]) -> list[str]:
+    """The per-variant summary as Markdown table lines."""
     header = ["variant", "runs", "mean EPE px", "mean EPE ratio",
               *[f"ratio {z} px" for z in sizes], "mean NCC after", "max fold fraction",
               "mean wall s", "runs at cap"]
     rows = []
-    for item in data["summary"]:
+    for item in summary:
         if not item["runs"]:
             rows.append([item["variant"], f"0 ({item['errors']} errors)"] + ["–"] *
                         (len(header) - 2))
@@ -725,11 +741,11 @@ def quality_section(data: dict[str, Any]) -> list[str]:
         rows.append([item["variant"], runs, _fmt(item["epe_mean"]), _fmt(item["epe_ratio"]),
                      *[_fmt(item[f"ratio_{z}"]) for z in sizes], _fmt(item["ncc_after"]),
                      _fmt(item["fold_max"], 4), _fmt(item["wall_mean"], 2), item["capped"]])
-    lines += table(header, rows)
-    lines += ["", *verdict(data["summary"]), ""]
-    lines += ["### EPE ratio per sample", "", "Lowest of each row in bold.", ""]
-    lines += per_sample_matrix(data["rows"], data["entries"])
-    lines += ["", "<details><summary>Every run</summary>", ""]
+    return table(header, rows)
+
+
+def _rest_of_quality(lines: list[str], data: dict[str, Any]) -> list[str]:
+    """The quality section after the per-sample matrix (every run, folded)."""
     lines += table(["variant", "sample", "EPE px", "EPE ratio", "NCC after", "fold fraction",
                     "iterations", "wall s"],
                    [[r["variant"], f"{r['size']}/{r['pair']}", _fmt(r["epe_mean"]),
@@ -898,7 +914,11 @@ def main(argv: list[str] | None = None) -> None:
     data["entries"] = manifest(settings.quality_sizes)
     log(f"quality: {len(data['entries'])} samples x {len(VARIANTS)} variants")
     data["rows"] = run_quality(data["entries"], settings.quality_cap, args.jobs)
-    data["summary"] = summarise(data["rows"], settings.quality_sizes)
+    multi = {(e["size"], e["pair"]) for e in data["entries"] if e.get("modality") == "multi"}
+    mono_rows = [r for r in data["rows"] if (r["size"], r["pair"]) not in multi]
+    data["summary"] = summarise(mono_rows, settings.quality_sizes)
+    data["summary_multi"] = summarise(
+        [r for r in data["rows"] if (r["size"], r["pair"]) in multi], settings.quality_sizes)
     write_csv(csv_path, data["rows"])
     data["speed"], data["sources"] = run_speed(settings)
     data["compare_size"] = settings.compare_size
