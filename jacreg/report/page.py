@@ -76,6 +76,9 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "jacreg_version": "jacreg version that wrote the run",
     "pictures_skipped": "pictures that failed and were skipped",
     "prealign_matrix": "the pre-alignment, reference pixel (x, y, 1) to matching pixel (x, y)",
+    "mi_image_before": "mutual information of reference and matching over the whole image",
+    "mi_image_after": "mutual information of reference and warped over the whole image "
+                      "(uncovered pixels as 0); diverged compares the two",
     "diverged": "true when ncc_after is more than 0.01 below ncc_before",
     "epe_mean": "mean end-point error against the ground truth, px (10% border excluded)",
     "epe_identity": "the same for a zero field, px",
