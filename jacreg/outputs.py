@@ -34,6 +34,8 @@ import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+import yaml
+
 from ._version import __version__
 from .errors import OutputExistsError, OutputFolderError, OutputInUseError, RunError
 
@@ -418,3 +420,59 @@ def staged_folder(folder: Path, force: bool = False, *,
             except BaseException:
                 shutil.rmtree(staging, ignore_errors=True)
                 raise
+
+
+# ---------------------------------------------------------------------------
+# writing inside an output folder
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a hidden sibling, then rename it over ``path`` (never half a file)."""
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        temporary.write_text(text, encoding="utf-8", newline="")
+        os.replace(temporary, path)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+
+
+def refuse_rerun(folder: Path, kind: str, spec: dict, force: bool, *, units: str,
+                 ignore: tuple[str, ...] = ()) -> None:
+    """Refuse a non-empty sweep or batch ``folder`` that may neither be resumed nor rerun.
+
+    Without ``force`` the folder must hold the same ``kind`` (its ``KIND.yaml`` equal to
+    ``spec``, the ``ignore`` keys aside) to be resumed; with ``force`` it must be one that
+    :func:`replace_refusal` lets jacreg rerun into.
+
+    Raises
+    ------
+    OutputExistsError
+        Naming why, and whether ``--force`` would help.
+    """
+    why = replace_refusal(folder, kind)
+    if force:
+        if why is not None:
+            raise OutputExistsError(f"output folder exists: {folder}, and --force cannot run "
+                                    f"the {kind} into it: {why}; choose another folder")
+        return
+    hint = f"; use --force to rerun {units} into it" if why is None else (
+        f"; --force cannot run the {kind} into it either: {why}")
+    found = stamp_kind(folder)
+    if found not in (None, kind):
+        raise OutputExistsError(f"output folder {folder} holds a jacreg {found}, not a {kind}; "
+                                "choose another folder")
+    marker = folder / f"{kind}.yaml"
+    if not marker.is_file():
+        raise OutputExistsError(f"output folder exists and holds no {kind}: {folder}{hint}")
+    try:
+        stored = yaml.safe_load(marker.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        stored = None
+
+    def compared(raw: object) -> object:
+        return {k: v for k, v in raw.items() if k not in ignore} if isinstance(raw, dict) else raw
+
+    if not isinstance(stored, dict) or compared(stored) != compared(spec):
+        raise OutputExistsError(f"output folder {folder} holds a different {kind} "
+                                f"(its {kind}.yaml differs){hint}")

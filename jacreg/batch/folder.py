@@ -13,43 +13,19 @@ import yaml
 from ..errors import OutputExistsError
 from ..outputs import (
     refuse_protected,
+    refuse_rerun,
     remove_stale_lock,
     remove_stale_staging,
-    replace_refusal,
     stamp_kind,
     write_stamp,
+    write_text_atomic,
 )
-from ..sweep.summary import EPE_METRICS, SUMMARY_METRICS, _write_atomic
+from ..sweep.summary import EPE_METRICS, SUMMARY_METRICS
 from .spec import Batch, _write_pages
 
 #: Columns of ``summary.csv`` besides the metrics.
 FIELD_COLUMNS = ("field_mean_x", "field_mean_y")
 
-
-
-def _refuse_existing(folder: Path, batch: Batch, force: bool) -> None:
-    """Refuse a non-empty folder the batch may neither resume nor (``force``) rerun into."""
-    why = replace_refusal(folder, "batch")
-    if force:
-        if why is not None:
-            raise OutputExistsError(f"output folder exists: {folder}, and --force cannot run "
-                                    f"the batch into it: {why}; choose another folder")
-        return
-    hint = "; use --force to rerun every frame into it" if why is None else (
-        f"; --force cannot run the batch into it either: {why}")
-    kind = stamp_kind(folder)
-    if kind not in (None, "batch"):
-        raise OutputExistsError(f"output folder {folder} holds a jacreg {kind}, not a batch; "
-                                "choose another folder")
-    marker = folder / "batch.yaml"
-    try:
-        stored = yaml.safe_load(marker.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError):
-        raise OutputExistsError(f"output folder exists and holds no batch: {folder}{hint}") \
-            from None
-    if stored != batch.raw:
-        raise OutputExistsError(f"output folder {folder} holds a different batch "
-                                f"(its batch.yaml differs){hint}")
 
 
 def prepare_folder(folder: Path, batch: Batch, force: bool, inputs: Sequence[str | Path]) -> None:
@@ -59,7 +35,7 @@ def prepare_folder(folder: Path, batch: Batch, force: bool, inputs: Sequence[str
         raise OutputExistsError(f"output path exists and is not a folder: {folder}; "
                                 "choose another path (jacreg never removes it)")
     if folder.is_dir() and any(folder.iterdir()):
-        _refuse_existing(folder, batch, force)
+        refuse_rerun(folder, "batch", batch.raw, force, units="every frame")
     folder.mkdir(parents=True, exist_ok=True)
     if stamp_kind(folder) == "batch":
         # what a finished batch writes last must not outlive a rerun that stops early
@@ -68,7 +44,7 @@ def prepare_folder(folder: Path, batch: Batch, force: bool, inputs: Sequence[str
             (folder / name).unlink(missing_ok=True)
     else:
         write_stamp(folder, "batch")
-    _write_atomic(folder / "batch.yaml",
+    write_text_atomic(folder / "batch.yaml",
                   yaml.safe_dump(batch.raw, sort_keys=False, allow_unicode=True))
     _write_pages(batch, folder)
 
@@ -107,5 +83,5 @@ def write_summary(folder: Path, rows: Sequence[dict[str, Any]]) -> None:
     writer = csv.DictWriter(text, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
     writer.writerows({k: ("" if v is None else v) for k, v in row.items()} for row in rows)
-    _write_atomic(folder / "summary.csv", text.getvalue())
+    write_text_atomic(folder / "summary.csv", text.getvalue())
 

@@ -15,7 +15,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from .page import check_may_write, display_picture, figure_html, page_html, write_text_atomic
+from ..outputs import write_text_atomic
+from .page import check_may_write, display_picture, figure_html, page_html
 
 #: Files this module writes into a sweep folder (``jacreg.outputs.SWEEP_FILES`` should list
 #: them; the montages' ``*_display.png`` match its ``montage.*\\.png`` pattern already).

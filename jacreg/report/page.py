@@ -125,17 +125,6 @@ document.querySelectorAll('.flicker').forEach(function (box) {
 # small writers and readers
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a hidden sibling, then rename it over ``path`` (never half a page)."""
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        temporary.write_text(text, encoding="utf-8", newline="")
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-
-
 def _write_png_atomic(path: Path, image: np.ndarray) -> None:
     ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 6])
     if not ok:

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import yaml
 
+from ..outputs import write_text_atomic
 from .page import (
     _WIDE,
     METRIC_DESCRIPTIONS,
@@ -46,7 +47,6 @@ from .page import (
     display_picture,
     figure_html,
     page_html,
-    write_text_atomic,
 )
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import io
 import itertools
-import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -18,11 +17,12 @@ from ..errors import JacregError, OutputExistsError
 from ..io import read_image
 from ..outputs import (
     refuse_protected,
+    refuse_rerun,
     remove_stale_lock,
     remove_stale_staging,
-    replace_refusal,
     stamp_kind,
     write_stamp,
+    write_text_atomic,
 )
 from ..report.montage import Axis, Cell, plot_montage
 from .spec import GridPoint, Sweep, label, short_names
@@ -49,53 +49,6 @@ DISPLAY_NAMES = {
 # the output folder
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a hidden sibling, then rename it over ``path``."""
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        temporary.write_text(text, encoding="utf-8", newline="")
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-
-
-def _without_table(raw: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in raw.items() if k != "table"}
-
-
-def _same_sweep(marker: Path, raw: dict[str, Any]) -> bool:
-    try:
-        stored = yaml.safe_load(marker.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError):
-        return False
-    if not isinstance(stored, dict):
-        return False
-    return _without_table(stored) == _without_table(raw)
-
-
-def _refuse_existing(folder: Path, sweep: Sweep, force: bool) -> None:
-    """Refuse a non-empty ``folder`` a sweep may neither resume nor (with ``force``) rerun into."""
-    marker = folder / "sweep.yaml"
-    why = replace_refusal(folder, "sweep")
-    if force:
-        if why is not None:
-            raise OutputExistsError(f"output folder exists: {folder}, and --force cannot run "
-                                    f"the sweep into it: {why}; choose another folder")
-        return
-    hint = "; use --force to rerun every grid point into it" if why is None else (
-        f"; --force cannot run the sweep into it either: {why}")
-    kind = stamp_kind(folder)
-    if kind not in (None, "sweep"):
-        raise OutputExistsError(f"output folder {folder} holds a jacreg {kind}, not a sweep; "
-                                "choose another folder")
-    if not marker.is_file():
-        raise OutputExistsError(f"output folder exists and holds no sweep: {folder}{hint}")
-    if not _same_sweep(marker, sweep.raw):
-        raise OutputExistsError(f"output folder {folder} holds a different sweep "
-                                f"(its sweep.yaml differs){hint}")
-
-
 def prepare_folder(folder: Path, sweep: Sweep, force: bool, *,
                    inputs: Sequence[str | Path] = ()) -> None:
     """Create or check the sweep's output folder; write ``sweep.yaml`` and the stamp.
@@ -113,11 +66,12 @@ def prepare_folder(folder: Path, sweep: Sweep, force: bool, *,
         raise OutputExistsError(f"output path exists and is not a folder: {folder}; "
                                 "choose another path (jacreg never removes it)")
     if folder.is_dir() and any(folder.iterdir()):
-        _refuse_existing(folder, sweep, force)
+        refuse_rerun(folder, "sweep", sweep.raw, force, units="every grid point",
+                     ignore=("table",))
     folder.mkdir(parents=True, exist_ok=True)
     if stamp_kind(folder) != "sweep":
         write_stamp(folder, "sweep")
-    _write_atomic(folder / "sweep.yaml",
+    write_text_atomic(folder / "sweep.yaml",
                   yaml.safe_dump(sweep.raw, sort_keys=False, allow_unicode=True))
 
 
@@ -161,7 +115,7 @@ def write_summary(folder: Path, sweep: Sweep, rows: Sequence[dict[str, Any]]) ->
     writer = csv.DictWriter(text, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
     writer.writeheader()
     writer.writerows({k: ("" if v is None else v) for k, v in row.items()} for row in rows)
-    _write_atomic(folder / "summary.csv", text.getvalue())
+    write_text_atomic(folder / "summary.csv", text.getvalue())
 
 
 # ---------------------------------------------------------------------------
