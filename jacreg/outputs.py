@@ -148,31 +148,27 @@ def refuse_protected(folder: Path, inputs: Iterable[str | Path] = ()) -> None:
                                     "choose a folder that holds none of the inputs")
 
 
-def _is_sweep_entry(entry: Path) -> bool:
+#: What a sweep or batch folder holds at its top besides run folders and ``errors/``:
+#: its files, their name patterns, and sub-folders of one file type (a batch's stack pages).
+COLLECTION_ENTRIES = {
+    "sweep": (SWEEP_FILES, SWEEP_FILE_PATTERNS, {}),
+    "batch": (BATCH_FILES, BATCH_FILE_PATTERNS, {"frames": ".tif"}),
+}
+
+
+def _is_collection_entry(entry: Path, kind: str) -> bool:
+    """Whether ``entry`` of a sweep or batch folder is one jacreg writes there."""
+    files, patterns, folders = COLLECTION_ENTRIES[kind]
     name = entry.name
-    if name in SWEEP_FILES or any(p.fullmatch(name) for p in SWEEP_FILE_PATTERNS):
+    if name in files or any(p.fullmatch(name) for p in patterns):
         return entry.is_file() and not entry.is_symlink()
     if HIDDEN.fullmatch(name):
         return True
     if not entry.is_dir() or entry.is_symlink():
         return False
-    if name == "errors":
-        return all(e.suffix == ".txt" and e.is_file() for e in entry.iterdir())
-    return stamp_kind(entry) == "run"
-
-
-def _is_batch_entry(entry: Path) -> bool:
-    name = entry.name
-    if name in BATCH_FILES or any(p.fullmatch(name) for p in BATCH_FILE_PATTERNS):
-        return entry.is_file() and not entry.is_symlink()
-    if name == "frames" and entry.is_dir() and not entry.is_symlink():
-        return all(e.suffix == ".tif" and e.is_file() for e in entry.iterdir())
-    if HIDDEN.fullmatch(name):
-        return True
-    if not entry.is_dir() or entry.is_symlink():
-        return False
-    if name == "errors":
-        return all(e.suffix == ".txt" and e.is_file() for e in entry.iterdir())
+    suffix = {"errors": ".txt", **folders}.get(name)
+    if suffix is not None:
+        return all(e.suffix == suffix and e.is_file() for e in entry.iterdir())
     return stamp_kind(entry) == "run"
 
 
@@ -183,10 +179,8 @@ def foreign_entry(folder: Path, kind: str) -> str | None:
             named = entry.name in RUN_NAMES or any(p.fullmatch(entry.name)
                                                    for p in RUN_NAME_PATTERNS)
             mine = named and entry.is_file() and not entry.is_symlink()
-        elif kind == "batch":
-            mine = _is_batch_entry(entry)
         else:
-            mine = _is_sweep_entry(entry)
+            mine = _is_collection_entry(entry, kind)
         if not mine:
             return entry.name
     return None

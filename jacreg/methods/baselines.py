@@ -6,7 +6,7 @@ pixels) in the reference frame with the project's convention
     reference(x) = matching(x + u(x)),
 
 i.e. ``cv2.remap(matching, gx + u_x, gy + u_y, cv2.INTER_LINEAR)`` approximates the
-reference. :func:`register_baseline` wraps that field into the same
+reference. :func:`register_flow` wraps that field into the same
 :class:`~jacreg.result.Registration` a Jacobian run returns, so ``jacreg run``
 writes the same files (warped image, field, mesh, ``metrics.json``).
 
@@ -303,19 +303,3 @@ def register_flow(
     )
     result.metrics["optimize_time_s"] = flow.time_s
     return result
-
-
-def register_baseline(
-    reference: np.ndarray,
-    matching: np.ndarray,
-    config: RunConfig,
-    *,
-    ground_truth: np.ndarray | None = None,
-    started: float | None = None,
-    callback: Callable | None = None,
-) -> Registration:
-    """:func:`register_flow` with the solver of :data:`SOLVERS` named by ``config.method``."""
-    if config.method not in SOLVERS:
-        raise ValueError(f"not a baseline method: {config.method!r}; one of {', '.join(SOLVERS)}")
-    return register_flow(SOLVERS[config.method], reference, matching, config,
-                         ground_truth=ground_truth, started=started, callback=callback)
