@@ -224,7 +224,7 @@ def resolve(
     except ValidationError as exc:
         raise ConfigError(_format_validation_error(exc)) from None
     if base_dir is not None:
-        for key in ("reference", "matching", "ground_truth"):
+        for key in ("reference", "matching", "ground_truth", "reference_mask", "matching_mask"):
             value = getattr(config, key)
             if value is not None and not Path(value).is_absolute():
                 setattr(config, key, str((base_dir / value).resolve()))

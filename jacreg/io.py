@@ -260,6 +260,40 @@ def read_pair(reference: str | Path, matching: str | Path) -> tuple[np.ndarray, 
                                    f"matching image {paths[1].name}"))
 
 
+def check_mask(mask: Any, shape: tuple[int, int], name: str = "mask",
+               image: str = "its image") -> np.ndarray:
+    """Validate a mask array of an image of ``shape``: nonzero = inside; return it as bool.
+
+    Raises
+    ------
+    ImageError
+        If it is not a 2D numeric array of the image's size, holds NaN or infinite
+        values, or has no inside pixel.
+    """
+    mask = np.asarray(mask)
+    if not (np.issubdtype(mask.dtype, np.number) or mask.dtype == np.bool_):
+        raise ImageError(f"{name} holds {mask.dtype} values; expected a gray image or array")
+    if mask.shape != tuple(shape):
+        size = (f"{mask.shape[1]}x{mask.shape[0]}" if mask.ndim == 2
+                else f"of shape {mask.shape}")
+        raise ImageError(f"{name} is {size}, {image} is {shape[1]}x{shape[0]}; "
+                         "a mask must have its image's size")
+    if np.issubdtype(mask.dtype, np.floating) and not np.all(np.isfinite(mask)):
+        raise ImageError(f"{name} holds NaN or infinite values")
+    inside = mask != 0
+    if not inside.any():
+        raise ImageError(f"{name} is empty (no nonzero pixel): nothing inside to register")
+    return inside
+
+
+def read_mask(path: str | Path, shape: tuple[int, int], name: str = "reference mask",
+              image: str = "the reference image") -> np.ndarray:
+    """Read a mask image (nonzero = inside) as bool and check it against ``shape``."""
+    path = Path(path)
+    raw = read_raw_image(path, name)
+    return check_mask(raw, shape, f"{name} {path.name}", image)
+
+
 def check_field(field: Any, shape: tuple[int, int], name: str = "ground truth") -> np.ndarray:
     """Validate a displacement field ``(H, W, 2)`` of real numbers and return it as float64."""
     if not isinstance(field, np.ndarray):

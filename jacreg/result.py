@@ -16,7 +16,14 @@ import numpy as np
 
 from ._version import __version__
 from .core.mesh import FILL_VALUE, Rendering, fold_fraction, rasterize
-from .core.metrics import endpoint_error, map_jacobian_min, mse, mutual_information, ncc
+from .core.metrics import (
+    endpoint_error,
+    interior_mask,
+    map_jacobian_min,
+    mse,
+    mutual_information,
+    ncc,
+)
 from .core.prealign import resample
 from .errors import JacregWarning
 
@@ -82,6 +89,9 @@ class Registration:
         The pre-alignment (``prealign``): reference pixel (x, y, 1) to matching pixel
         (x, y). The mesh positions (``original``, ``final``) are then in the frame of
         the pre-aligned matching image; ``field`` is of the composed map.
+    reference_mask, matching_mask : ndarray of bool, shape (H, W), optional
+        The masks of the run (True inside; None: no mask or all inside). The
+        metrics are computed over the reference mask (:func:`compute_metrics`).
     """
 
     config: RunConfig
@@ -105,6 +115,8 @@ class Registration:
     metrics: dict[str, Any] = field(default_factory=dict)
     warped_by_mesh: bool = True
     prealign_matrix: np.ndarray | None = None
+    reference_mask: np.ndarray | None = None
+    matching_mask: np.ndarray | None = None
 
     @property
     def warped(self) -> np.ndarray:
@@ -195,10 +207,18 @@ def compute_metrics(
     ground_truth: np.ndarray | None,
     wall_time_s: float,
 ) -> dict[str, Any]:
-    """The figures of ``metrics.json`` (see the README for each key)."""
+    """The figures of ``metrics.json`` (see the README for each key).
+
+    With a reference mask (``result.reference_mask``) every image figure and the
+    EPE are taken over the pixels inside it only; ``mask_fraction`` is its share
+    of the reference's pixels (1 without a mask).
+    """
+    inside = result.reference_mask
     ref, mat = result.reference, result.matching
     covered = result.rendering.covered
     warped = result.rendering.warped
+    if inside is not None:  # only the masked pixels are compared (as elastix's fixed mask)
+        ref, mat, warped, covered = ref[inside], mat[inside], warped[inside], covered[inside]
     metrics: dict[str, Any] = {
         "method": result.config.method,
         "mode": result.config.mode,
@@ -216,7 +236,7 @@ def compute_metrics(
         # off the image loses information, which the covered-only figures hide
         "mi_image_before": mutual_information(ref, mat),
         "mi_image_after": mutual_information(ref, warped),
-        "coverage": float(covered.mean()),
+        "coverage": float(result.rendering.covered.mean()),
         "fold_fraction": fold_fraction(result.final),
         "jacobian_min": map_jacobian_min(result.rendering.field),
         "mean_displacement_px": float(
@@ -229,6 +249,7 @@ def compute_metrics(
         "wall_time_s": wall_time_s,
         "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
         "jacreg_version": __version__,
+        "mask_fraction": 1.0 if inside is None else float(inside.mean()),
     }
     before, after = metrics["mi_image_before"], metrics["mi_image_after"]
     metrics["diverged"] = bool(after < (1 - DIVERGED_MI) * before)
@@ -242,11 +263,27 @@ def compute_metrics(
             JacregWarning, stacklevel=4)
     if ground_truth is not None:
         truth = np.asarray(ground_truth, dtype=np.float64)
-        epe = endpoint_error(result.rendering.field, truth)
-        epe_identity = endpoint_error(np.zeros_like(truth), truth)
+        epe, epe_identity = _endpoint_errors(result.rendering.field, truth, inside)
         metrics.update(
             epe_mean=epe,
             epe_identity=epe_identity,
             epe_ratio=epe / epe_identity if epe_identity > 0 else None,
         )
     return metrics
+
+
+def _endpoint_errors(field: np.ndarray, truth: np.ndarray, inside: np.ndarray | None
+                     ) -> tuple[float, float]:
+    """Mean EPE of ``field`` and of the identity over the interior (inside the mask, if any).
+
+    Without a mask :func:`jacreg.core.metrics.endpoint_error`; with one, the
+    interior pixels inside the reference mask (all of the mask's pixels if none
+    of them is interior).
+    """
+    if inside is None:
+        return endpoint_error(field, truth), endpoint_error(np.zeros_like(truth), truth)
+    pixels = interior_mask(truth.shape[:2]) & inside
+    if not pixels.any():
+        pixels = inside
+    error = np.linalg.norm(np.asarray(field, np.float64) - truth, axis=-1)
+    return float(error[pixels].mean()), float(np.linalg.norm(truth, axis=-1)[pixels].mean())

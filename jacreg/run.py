@@ -13,7 +13,7 @@ import numpy as np
 from ._version import __version__
 from .config import RunConfig, load_config
 from .errors import ConfigError, JacregWarning
-from .io import read_field, read_pair
+from .io import read_field, read_mask, read_pair
 from .methods import register
 from .outputs import staged_folder
 from .report.folder import write_result
@@ -36,6 +36,13 @@ def load_inputs(config: RunConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray |
     reference, matching = read_pair(config.reference, config.matching)
     truth = read_field(config.ground_truth, reference.shape) if config.ground_truth else None
     return reference, matching, truth
+
+
+def load_masks(config: RunConfig, shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    """The config's ``reference_mask`` and ``matching_mask`` (those set), as bool arrays."""
+    return {key: read_mask(getattr(config, key), shape, key.replace("_", " "),
+                           f"the {key.split('_')[0]} image")
+            for key in ("reference_mask", "matching_mask") if getattr(config, key)}
 
 
 def _logger(path: Path) -> tuple[logging.Logger, logging.Handler]:
@@ -85,8 +92,10 @@ def run_experiment(
         inputs.append(config_path)
     folder = Path(output) if output is not None else default_output(config_path, config)
     reference, matching, truth = load_inputs(config)
+    masks = load_masks(config, reference.shape)
     warn_if_slow(reference.shape, config)
-    inputs += [p for p in (config.reference, config.matching, config.ground_truth) if p]
+    inputs += [p for p in (config.reference, config.matching, config.ground_truth,
+                           config.reference_mask, config.matching_mask) if p]
     with staged_folder(folder, force=force, inputs=inputs) as staging:
         log, handler = _logger(staging / "run.log")
         try:
@@ -96,7 +105,8 @@ def run_experiment(
             log.info("images %s and %s, %dx%d", config.reference, config.matching,
                      reference.shape[1], reference.shape[0])
             started = time.perf_counter()
-            result = register(reference, matching, config, ground_truth=truth, progress=progress)
+            result = register(reference, matching, config, ground_truth=truth, progress=progress,
+                              **masks)
             for index, cycle in enumerate(result.cycles):
                 size = (f" on a mesh downsampled by {cycle.downsample}"
                         if cycle.downsample > 1 else "")

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .config import RunConfig, blur_schedule, core_settings
+from .core.masks import fill_outside, level_mask
 from .core.mesh import (
     full_size_labels,
     full_size_points,
@@ -167,6 +168,8 @@ def run_schedule(
     *,
     solver: CycleSolver = run_cycle,
     callback: Callback | None = None,
+    reference_mask: np.ndarray | None = None,
+    matching_mask: np.ndarray | None = None,
 ) -> ScheduleOutcome:
     """Run the cycles of the blur schedule, each from the previous cycle's positions.
 
@@ -176,10 +179,15 @@ def run_schedule(
     ``multiscale.downsample`` a blurred cycle runs on a coarser mesh
     (:mod:`jacreg.core.pyramid`); what is kept of it is converted to full size.
     ``callback`` gets an :class:`Event` at each cycle's start and end and
-    after every iteration.
+    after every iteration. ``reference_mask`` and ``matching_mask`` (bool (H, W),
+    True inside, or None) keep what lies outside them from the result
+    (:mod:`jacreg.core.masks`): the outside pixels are filled from the inside
+    before any preprocessing, and each level's fields see the level's masks.
     """
     schedule = blur_schedule(config)
     core = core_settings(config)
+    masks = (reference_mask, matching_mask)
+    reference, matching = fill_outside(reference, masks[0]), fill_outside(matching, masks[1])
     diffused = diffuse_pair(reference, matching, core.preprocess)
     shape = reference.shape
     positions = None  # node positions on the current level's grid
@@ -190,9 +198,10 @@ def run_schedule(
         factor = level_factor(blur, shape, core.multiscale)
         level = level_shape(shape, factor)
         settings = level_settings(cycle_settings(config, blur), factor)
-        fields = reference_fields(downsample(pre[0], level), settings)
+        fields = reference_fields(downsample(pre[0], level), settings,
+                                  level_mask(masks[0], level))
         nodes = node_features(downsample(pre[1], level), settings,
-                              information_scale(settings, factor))
+                              information_scale(settings, factor), level_mask(masks[1], level))
         positions = (identity_positions(level) if positions is None
                      else resample_positions(positions, level))
         report = _reporter(callback, index, len(schedule), blur, factor)
@@ -204,7 +213,8 @@ def run_schedule(
         )
         if first is None:
             first = ((cycle.det_initial, cycle.decomposition_initial) if factor == 1
-                     else _full_size_state(pre, identity_positions(shape), config, blur)[2:])
+                     else _full_size_state(pre, identity_positions(shape), config, blur,
+                                           masks)[2:])
         ends.append(CycleEnd(
             blur, resample_positions(cycle.positions, shape), cycle.records,
             cycle.stop_reason, cycle.optimize_time_s,
@@ -219,7 +229,8 @@ def run_schedule(
         report(Stage.CYCLE_END)
     det_final, last = cycle.det_final, cycle.decomposition_final
     if factor > 1:  # a schedule that ends blurred: the last state and fields at full size
-        fields, nodes, det_final, last = _full_size_state(pre, ends[-1].positions, config, blur)
+        fields, nodes, det_final, last = _full_size_state(pre, ends[-1].positions, config, blur,
+                                                          masks)
         # the last cycle's classes and crossings as the full-size mesh has them
         ends[-1].classes, ends[-1].crossings = last.classes, crossing_points(last)
     return ScheduleOutcome(
@@ -240,13 +251,15 @@ def _reporter(callback: Callback | None, index: int, cycles: int, blur: int,
 
 
 def _full_size_state(pre: tuple[np.ndarray, np.ndarray], positions: np.ndarray,
-                     config: RunConfig, blur: int
+                     config: RunConfig, blur: int,
+                     masks: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
                      ) -> tuple[ReferenceFields, NodeFeatures, np.ndarray, Decomposition]:
     """Full-size fields, nodes, determinant and decomposition at ``positions`` (blur ``blur``).
 
-    For the pictures and figures of a cycle that ran downsampled.
+    For the pictures and figures of a cycle that ran downsampled (``masks``: the run's).
     """
     settings = cycle_settings(config, blur)
-    fields, nodes = reference_fields(pre[0], settings), node_features(pre[1], settings)
+    fields = reference_fields(pre[0], settings, masks[0])
+    nodes = node_features(pre[1], settings, inside=masks[1])
     det = evaluate(fields, nodes, positions, settings).det
     return fields, nodes, det, decompose(det, positions, settings.near_zero)

@@ -186,6 +186,14 @@ class RunConfig(_Section):
     reference: str | None = Field(None, description="Reference (fixed) image path.")
     matching: str | None = Field(None, description="Matching (moving) image path.")
     ground_truth: str | None = Field(None, description="Optional .npy field (H, W, 2).")
+    reference_mask: str | None = Field(
+        None, description="Optional mask image of the reference (nonzero = inside): positions "
+        "outside exert no force and the metrics are taken inside only."
+    )
+    matching_mask: str | None = Field(
+        None, description="Optional mask image of the matching image (nonzero = inside): its "
+        "pixels outside take no own step and do not enter the similarity statistics."
+    )
     mode: Mode = Field("global", description="global, local-rigid or local-non-rigid.")
     method: Method = Field("jacobian", description="jacobian or a baseline.")
     prealign: Prealign = Field(

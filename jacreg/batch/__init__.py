@@ -92,7 +92,8 @@ def _inputs(batch: Batch) -> list[str | Path]:
     """The config file and every image read: never inside the output folder."""
     run = resolve({**batch.run, "matching": batch.frames[0]}, base_dir=batch.base_dir)
     return [batch.path, *batch.frames,
-            *(p for p in (run.reference, run.ground_truth) if p)]
+            *(p for p in (run.reference, run.ground_truth, run.reference_mask,
+                          run.matching_mask) if p)]
 
 
 def default_folder(batch: Batch) -> Path:

@@ -25,6 +25,7 @@ from functools import cached_property
 import numpy as np
 
 from . import kernels
+from .masks import node_weights, restrict_reference
 from .sampling import as_vectors, edge_normalize, image_gradient, row_bands, sample
 from .settings import StepSettings
 from .similarity import LazyState, similarity_of
@@ -67,6 +68,7 @@ class NodeFeatures:
     grad_norm: np.ndarray  # |∇M(x_k)| of the raw gradient (information weight)
     information_scale: float = 1.0  # factor on |gM| / |d| (downsampled levels: jacreg.core.pyramid)
     similarity: LazyState | None = None  # optimize.similarity other than ssd (core.similarity)
+    passive: np.ndarray | None = None  # bool (H, W): outside the matching mask, no own step
 
     @cached_property
     def m_conj(self) -> np.ndarray:
@@ -109,11 +111,14 @@ def objective_gradient(
     return (raw_x, raw_y, *objective_of(config).gradient(raw_x, raw_y, config))
 
 
-def reference_fields(reference: np.ndarray, config: StepSettings) -> ReferenceFields:
+def reference_fields(reference: np.ndarray, config: StepSettings,
+                     inside: np.ndarray | None = None) -> ReferenceFields:
     """Precompute the reference fields the objective samples at sub-pixel positions.
 
     The float32 stacks are filled one channel at a time, so no float64 copy of
-    a whole stack is ever held.
+    a whole stack is ever held. ``inside`` (bool (H, W), the reference mask)
+    zeroes the gradient channels outside it, so that positions there exert no
+    force (:func:`jacreg.core.masks.restrict_reference`).
     """
     ref_x, ref_y, g_x, g_y = objective_gradient(reference, config)
     values = np.empty((*reference.shape, 4), dtype=np.float32)
@@ -122,6 +127,7 @@ def reference_fields(reference: np.ndarray, config: StepSettings) -> ReferenceFi
     derivatives = np.empty_like(values)
     derivatives[..., 1], derivatives[..., 0] = np.gradient(g_x)  # d/dy, d/dx
     derivatives[..., 3], derivatives[..., 2] = np.gradient(g_y)
+    restrict_reference(values, derivatives, inside)
     return ReferenceFields(values, derivatives)
 
 
@@ -131,32 +137,43 @@ EIGHT_BIT_INFORMATION = 1.0 / 255.0
 
 
 def node_features(matching: np.ndarray, config: StepSettings,
-                  information_scale: float = 1.0) -> NodeFeatures:
+                  information_scale: float = 1.0,
+                  inside: np.ndarray | None = None) -> NodeFeatures:
     """Read every node's matching gradient (and intensity) at its original pixel.
 
     ``information_scale`` is the level's factor on ``w_info`` (:mod:`jacreg.core.pyramid`);
     with ``regularization.information_unit: 8-bit`` (the thesis preset) it is
     multiplied by :data:`EIGHT_BIT_INFORMATION`, so ``w_info`` is the thesis's.
+    ``inside`` (bool (H, W), the matching mask) makes the nodes outside it
+    passive: no own step, information weight 0 (``grad_norm`` 0), left out of
+    the similarity terms' statistics (:mod:`jacreg.core.masks`).
     """
     if config.regularization.information_unit == "8-bit":
         information_scale = information_scale * EIGHT_BIT_INFORMATION
     mat_x, mat_y, m_x, m_y = objective_gradient(matching, config)
+    grad_norm = np.hypot(mat_x, mat_y).astype(np.float32)
+    passive = None if inside is None else ~inside
+    if passive is not None:
+        grad_norm[passive] = 0.0
     return NodeFeatures(
         m_x=m_x.astype(np.float32),
         m_y=m_y.astype(np.float32),
         value=np.asarray(matching, dtype=np.float32),
-        grad_norm=np.hypot(mat_x, mat_y).astype(np.float32),
+        grad_norm=grad_norm,
         information_scale=information_scale,
-        similarity=_similarity_state(matching, config),
+        similarity=_similarity_state(matching, config, inside),
+        passive=passive,
     )
 
 
-def _similarity_state(matching: np.ndarray, config: StepSettings) -> LazyState | None:
+def _similarity_state(matching: np.ndarray, config: StepSettings,
+                      inside: np.ndarray | None = None) -> LazyState | None:
     """The cycle's state of ``optimize.similarity`` (None for the inline SSD term or no weight)."""
     similarity = similarity_of(config)
     if similarity is None or config.intensity_weight <= 0:
         return None
-    return LazyState(similarity, np.asarray(matching, dtype=np.float32), config)
+    return LazyState(similarity, np.asarray(matching, dtype=np.float32), config,
+                     weights=node_weights(inside))
 
 
 def evaluate(

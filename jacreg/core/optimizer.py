@@ -71,6 +71,8 @@ def gradient_step(
     weight = damping_weight(current.cost, config.damping)
     if current.free is not None:
         weight[current.free] = 0.0
+    if nodes.passive is not None:  # outside the matching mask: no data force (core.masks)
+        weight[nodes.passive] = 0.0
     weight *= np.float32(1.0 / 6.0)
     step = np.empty((*shape, 2), dtype=np.float32)
     code, intensity, plateau = kernel_settings(config)

@@ -64,8 +64,13 @@ class SimilarityState:
 class Similarity:
     """A similarity term by its config name: :meth:`prepare` gives its per-cycle state."""
 
-    def prepare(self, reference: np.ndarray, matching: np.ndarray, config) -> SimilarityState:
-        """The state of one cycle; ``reference`` and ``matching`` are the cycle's images."""
+    def prepare(self, reference: np.ndarray, matching: np.ndarray, config,
+                weights: np.ndarray | None = None) -> SimilarityState:
+        """The state of one cycle; ``reference`` and ``matching`` are the cycle's images.
+
+        ``weights`` (H, W) are the nodes' weights in the statistics (1 inside the
+        matching mask, 0 outside: :mod:`jacreg.core.masks`); None: all nodes count.
+        """
         raise NotImplementedError
 
 
@@ -86,16 +91,22 @@ def hat_weights(values: np.ndarray, low: float, high: float, bins: int
     return index, t - index
 
 
-def joint_histogram(w_index, w_frac, m_index, m_frac, bins: int) -> np.ndarray:
-    """Joint probability ``P(a, b)`` of the hat-kernel estimate, shape ``(bins, bins)``."""
+def joint_histogram(w_index, w_frac, m_index, m_frac, bins: int,
+                    weights: np.ndarray | None = None) -> np.ndarray:
+    """Joint probability ``P(a, b)`` of the hat-kernel estimate, shape ``(bins, bins)``.
+
+    ``weights`` (one per sample, optional) weight each sample's kernel (masks).
+    """
     flat = (w_index * bins + m_index).ravel()
     wf, mf = w_frac.ravel(), m_frac.ravel()
     counts = np.zeros(bins * bins)
     for da, wa in ((0, 1.0 - wf), (1, wf)):  # the four corners of the kernel, whole-array
         for db, wb in ((0, 1.0 - mf), (1, mf)):
-            counts += np.bincount(flat + (da * bins + db), weights=wa * wb,
+            corner = wa * wb if weights is None else wa * wb * weights.ravel()
+            counts += np.bincount(flat + (da * bins + db), weights=corner,
                                   minlength=bins * bins)
-    return (counts / max(wf.size, 1)).reshape(bins, bins)
+    total = max(wf.size, 1) if weights is None else max(float(weights.sum()), 1e-12)
+    return (counts / total).reshape(bins, bins)
 
 
 def mutual_information(joint: np.ndarray) -> float:
@@ -121,8 +132,10 @@ class MutualInformationState(SimilarityState):
     ``d P log P`` that sum to zero drop out).
     """
 
-    def __init__(self, reference: np.ndarray, matching: np.ndarray, bins: int) -> None:
+    def __init__(self, reference: np.ndarray, matching: np.ndarray, bins: int,
+                 weights: np.ndarray | None = None) -> None:
         self.bins = bins
+        self.weights = weights  # nodes' weights in the histogram (None: all count)
         self.low, self.high = float(np.min(reference)), float(np.max(reference))
         self.width = max(self.high - self.low, 1e-12) / (bins - 1)  # h, intensity per bin
         m_low, m_high = float(np.min(matching)), float(np.max(matching))
@@ -133,7 +146,8 @@ class MutualInformationState(SimilarityState):
 
     def update(self, warped: np.ndarray) -> None:
         w_index, w_frac = hat_weights(warped, self.low, self.high, self.bins)
-        joint = joint_histogram(w_index, w_frac, self.m_index, self.m_frac, self.bins)
+        joint = joint_histogram(w_index, w_frac, self.m_index, self.m_frac, self.bins,
+                                self.weights)
         self.value = mutual_information(joint)
         p_w, p_m = joint.sum(axis=1), joint.sum(axis=0)
         log_joint = np.log(np.maximum(joint, TINY))
@@ -159,19 +173,31 @@ class MutualInformationState(SimilarityState):
 class MutualInformation(Similarity):
     """``optimize.similarity: mi``: the histogram has ``optimize.mi_bins`` bins per image."""
 
-    def prepare(self, reference, matching, config):
-        return MutualInformationState(reference, matching, int(getattr(config, "mi_bins", 16)))
+    def prepare(self, reference, matching, config, weights=None):
+        return MutualInformationState(reference, matching, int(getattr(config, "mi_bins", 16)),
+                                      weights)
 
 
 # ---------------------------------------------------------------------------
 # local normalised cross-correlation
 
 
-def window_mean(image: np.ndarray, radius: int) -> np.ndarray:
-    """Mean over the ``(2 radius + 1)^2`` window around every pixel (border reflected)."""
+def window_mean(image: np.ndarray, radius: int, weights: np.ndarray | None = None
+                ) -> np.ndarray:
+    """Mean over the ``(2 radius + 1)^2`` window around every pixel (border reflected).
+
+    With ``weights`` (H, W) the weighted mean (a normalised convolution: only the
+    pixels of weight > 0 count; 0 where a window holds none of them).
+    """
     side = 2 * radius + 1
-    return cv2.boxFilter(np.asarray(image, np.float64), -1, (side, side), normalize=True,
-                         borderType=cv2.BORDER_REFLECT)
+    image = np.asarray(image, np.float64)
+    if weights is None:
+        return cv2.boxFilter(image, -1, (side, side), normalize=True,
+                             borderType=cv2.BORDER_REFLECT)
+    total = cv2.boxFilter(image * weights, -1, (side, side), normalize=True,
+                          borderType=cv2.BORDER_REFLECT)
+    norm = window_mean(weights, radius)
+    return np.divide(total, norm, out=np.zeros_like(total), where=norm > 1e-12)
 
 
 class CrossCorrelationState(SimilarityState):
@@ -185,20 +211,23 @@ class CrossCorrelationState(SimilarityState):
     scaled by the window's pixel count so that it does not shrink with the radius.
     """
 
-    def __init__(self, matching: np.ndarray, radius: int) -> None:
+    def __init__(self, matching: np.ndarray, radius: int,
+                 weights: np.ndarray | None = None) -> None:
         self.radius = max(1, int(radius))
+        self.weights = weights  # nodes' weights in the windows (None: all count)
         self.matching = np.asarray(matching, np.float64)
-        self.m_mean = window_mean(self.matching, self.radius)
-        self.m_var = np.maximum(window_mean(self.matching ** 2, self.radius)
+        self.m_mean = window_mean(self.matching, self.radius, weights)
+        self.m_var = np.maximum(window_mean(self.matching ** 2, self.radius, weights)
                                 - self.m_mean ** 2, 0.0)
         self.cost = self.coefficient = self.ratio = self.w_mean = None
 
     def update(self, warped: np.ndarray) -> None:
         warped = np.asarray(warped, np.float64)
         r = self.radius
-        w_mean = window_mean(warped, r)
-        w_var = np.maximum(window_mean(warped ** 2, r) - w_mean ** 2, 0.0)
-        cross = window_mean(warped * self.matching, r) - w_mean * self.m_mean
+        weights = self.weights
+        w_mean = window_mean(warped, r, weights)
+        w_var = np.maximum(window_mean(warped ** 2, r, weights) - w_mean ** 2, 0.0)
+        cross = window_mean(warped * self.matching, r, weights) - w_mean * self.m_mean
         product = w_var * self.m_var
         usable = (w_var > FLAT_VARIANCE) & (self.m_var > FLAT_VARIANCE)
         safe = np.where(usable, product, 1.0)
@@ -218,8 +247,8 @@ class CrossCorrelationState(SimilarityState):
 class CrossCorrelation(Similarity):
     """``optimize.similarity: ncc``: windows of radius ``optimize.ncc_radius`` px."""
 
-    def prepare(self, reference, matching, config):
-        return CrossCorrelationState(matching, int(getattr(config, "ncc_radius", 2)))
+    def prepare(self, reference, matching, config, weights=None):
+        return CrossCorrelationState(matching, int(getattr(config, "ncc_radius", 2)), weights)
 
 
 #: The similarity terms by their config name (``optimize.similarity``); ``ssd`` is inline.
@@ -248,14 +277,19 @@ class LazyState:
     the reference intensities arrive with the first :meth:`update`.
     """
 
-    def __init__(self, similarity: Similarity, matching: np.ndarray, config) -> None:
+    def __init__(self, similarity: Similarity, matching: np.ndarray, config,
+                 weights: np.ndarray | None = None) -> None:
         self.similarity, self.matching, self.config = similarity, matching, config
+        self.weights = weights  # nodes' weights (matching mask), see Similarity.prepare
         self.state: SimilarityState | None = None
 
     def update(self, reference: np.ndarray, warped: np.ndarray) -> None:
         """Prepare (once, from ``reference``) and recompute with ``warped``."""
         if self.state is None:
-            self.state = self.similarity.prepare(reference, self.matching, self.config)
+            self.state = (self.similarity.prepare(reference, self.matching, self.config)
+                          if self.weights is None else
+                          self.similarity.prepare(reference, self.matching, self.config,
+                                                  self.weights))
         self.state.update(warped)
 
     def term(self, rows, warped, direction_only):

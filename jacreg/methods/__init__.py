@@ -2,10 +2,13 @@
 
 Every method has one signature,
 
-    method(reference, matching, config, *, ground_truth=None, callback=None) -> Registration
+    method(reference, matching, config, *, ground_truth=None, callback=None,
+           reference_mask=None, matching_mask=None) -> Registration
 
 with the validated pair (float64 on [0, 1]), the resolved :class:`~jacreg.config.RunConfig`,
-an optional known field and an optional progress callback (:class:`jacreg.schedule.Event`).
+an optional known field, an optional progress callback (:class:`jacreg.schedule.Event`)
+and the optional masks (bool, True inside; None for no mask or one inside everywhere,
+:mod:`jacreg.core.masks`).
 :func:`register` checks the inputs and dispatches through :data:`METHODS` once. Adding a
 method is one such function and one entry in :data:`METHODS` (plus its name in the
 config's ``Method`` literal, which a test keeps equal to these keys).
@@ -24,8 +27,9 @@ import numpy as np
 
 from ..config import RunConfig, resolve
 from ..core import prealign
-from ..errors import ConfigError, JacregWarning
-from ..io import check_field, check_pair
+from ..core.masks import as_mask, fill_outside
+from ..errors import ConfigError, ImageError, JacregWarning
+from ..io import check_field, check_mask, check_pair
 from ..result import Registration, compute_metrics
 from ..schedule import Callback
 from .baselines import demons_flow, dis_flow, farneback_flow, register_flow
@@ -51,6 +55,8 @@ def register(
     ground_truth: np.ndarray | None = None,
     progress: bool = False,
     callback: Callback | None = None,
+    reference_mask: np.ndarray | None = None,
+    matching_mask: np.ndarray | None = None,
 ) -> Registration:
     """Register ``matching`` onto ``reference`` with the method of ``config.method``.
 
@@ -69,6 +75,14 @@ def register(
     callback : callable, optional
         Called with each progress :class:`~jacreg.schedule.Event` of the run
         (cycle start, iteration end, cycle end); baselines report none.
+    reference_mask, matching_mask : ndarray, shape (H, W), optional
+        Masks of the two images, nonzero = inside (elastix's fixed and moving
+        masks): what lies outside them does not influence the result inside.
+        Outside pixels are filled from the inside before any preprocessing,
+        matching nodes outside their mask take no own step (they follow the
+        regularization), reference positions outside exert no force, and the
+        metrics are computed inside the reference mask (:mod:`jacreg.core.masks`).
+        A mask inside everywhere is the same as none.
 
     Returns
     -------
@@ -91,39 +105,72 @@ def register(
     reference, matching = check_pair(reference, matching)
     if ground_truth is not None:
         ground_truth = check_field(ground_truth, reference.shape)
+    masks = {"reference_mask": _checked_mask(reference_mask, reference.shape, "reference"),
+             "matching_mask": _checked_mask(matching_mask, reference.shape, "matching")}
     if config.prealign != "none":
         return _prealigned(reference, matching, config, ground_truth=ground_truth,
-                           progress=progress, callback=callback)
+                           progress=progress, callback=callback, **masks)
     method = METHODS[config.method]
+    if not any(mask is not None for mask in masks.values()):
+        masks = {}  # the methods' plain signature: a run without masks is unchanged
     if not progress:
-        return method(reference, matching, config, ground_truth=ground_truth, callback=callback)
+        return method(reference, matching, config, ground_truth=ground_truth, callback=callback,
+                      **masks)
     from .._progress import progress_bar
 
     with progress_bar(callback) as report:
-        return method(reference, matching, config, ground_truth=ground_truth, callback=report)
+        return method(reference, matching, config, ground_truth=ground_truth, callback=report,
+                      **masks)
+
+
+def _checked_mask(mask: np.ndarray | None, shape: tuple[int, int], which: str
+                  ) -> np.ndarray | None:
+    """The ``which`` image's mask as bool (None: no mask, or one inside everywhere)."""
+    if mask is None:
+        return None
+    return as_mask(check_mask(mask, shape, f"{which}_mask", f"the {which} image"))
 
 
 def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, *,
                 ground_truth: np.ndarray | None, progress: bool,
-                callback: Callback | None) -> Registration:
+                callback: Callback | None, reference_mask: np.ndarray | None = None,
+                matching_mask: np.ndarray | None = None) -> Registration:
     """:func:`register` after a global pre-alignment ``A`` (``config.prealign``).
 
     The method registers ``reference`` with the matching image resampled by ``A``
     (``M(A x)``), so its mesh and ``warped`` are those of the pre-aligned pair; the
     field becomes that of the composed map ``x -> A(x + u(x))``, and the metrics are
     recomputed against the original matching image (``ncc_before`` is the unaligned pair's).
+    With masks, ``A`` is estimated on the pair filled from inside the masks
+    (:func:`jacreg.core.masks.fill_outside`), and the matching mask is carried by
+    ``A`` like the image (linear, then inside where at least half is). The
+    elastic stage then sees the filled matching image resampled by ``A`` (a linear
+    resampling of the original would mix outside pixels into the inside ones at the
+    mask's edge); ``warped`` is made from the original matching image afterwards.
     """
     started = time.perf_counter()
-    matrix = prealign.estimate(reference, matching, config.prealign)
+    matrix = prealign.estimate(fill_outside(reference, reference_mask),
+                               fill_outside(matching, matching_mask), config.prealign)
     elastic = config.model_copy(update={"prealign": "none"})
+    carried_mask = None
+    if matching_mask is not None:
+        carried_mask = prealign.resample(matching_mask.astype(np.float32), matrix) >= 0.5
+        if not carried_mask.any():
+            raise ImageError("matching_mask: no inside pixel is left after the pre-alignment "
+                             f"({config.prealign}); check the masks or set prealign: none")
     with warnings.catch_warnings():  # judged once below, against the unaligned pair
         warnings.simplefilter("ignore", JacregWarning)
-        result = register(reference, prealign.resample(matching, matrix), elastic,
-                          progress=progress, callback=callback)
+        result = register(reference, prealign.resample(fill_outside(matching, matching_mask),
+                                                        matrix), elastic,
+                          progress=progress, callback=callback, reference_mask=reference_mask,
+                          matching_mask=carried_mask)
     result.config = config
     result.matching = matching
+    result.matching_mask = matching_mask
     result.prealign_matrix = matrix
     result.rendering.field = prealign.compose(matrix, result.rendering.field).astype(np.float32)
+    if matching_mask is not None:  # the elastic stage saw the filled image: warp the original
+        result.rendering.warped = result.warp(matching)
     metrics = result.metrics
     result.metrics = compute_metrics(
         result,

@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 
 from ..config import RunConfig
+from ..core.masks import fill_outside
 from ..core.mesh import Rendering, identity_positions
 from ..core.nullset import count_crossings, label_regions, sign_classes
 from ..core.objectives import determinant_map
@@ -228,6 +229,8 @@ def register_flow(
     ground_truth: np.ndarray | None = None,
     started: float | None = None,
     callback: Callable | None = None,
+    reference_mask: np.ndarray | None = None,
+    matching_mask: np.ndarray | None = None,
 ) -> Registration:
     """Register with the optical-flow ``solver`` (one of :data:`SOLVERS`).
 
@@ -247,6 +250,11 @@ def register_flow(
     callback : callable, optional
         Accepted for the methods' common signature; a baseline is one opaque
         solver call and reports no progress.
+    reference_mask, matching_mask : ndarray of bool, shape (H, W), optional
+        True inside: the solver sees the pair with the outside filled from the
+        inside (:func:`jacreg.core.masks.fill_outside`; a baseline has no
+        per-pixel forces to restrict), and the metrics are taken inside the
+        reference mask.
 
     Returns
     -------
@@ -264,7 +272,7 @@ def register_flow(
         If the solver's field holds NaN or infinite values.
     """
     started = time.perf_counter() if started is None else started
-    flow = solver(reference, matching)
+    flow = solver(fill_outside(reference, reference_mask), fill_outside(matching, matching_mask))
     if not np.isfinite(flow.field).all():
         raise RunError(f"method {config.method} returned a displacement field with NaN or "
                        "infinite values")
@@ -293,6 +301,8 @@ def register_flow(
         det_initial=det_initial,
         det_final=det_final,
         warped_by_mesh=False,
+        reference_mask=reference_mask,
+        matching_mask=matching_mask,
     )
     result.metrics = compute_metrics(
         result,

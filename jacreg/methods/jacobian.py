@@ -24,6 +24,8 @@ def register_jacobian(
     *,
     ground_truth: np.ndarray | None = None,
     callback: Callback | None = None,
+    reference_mask: np.ndarray | None = None,
+    matching_mask: np.ndarray | None = None,
 ) -> Registration:
     """Register ``matching`` onto ``reference`` with the Jacobian-nullset method.
 
@@ -37,13 +39,17 @@ def register_jacobian(
         Known field with ``reference(x) = matching(x + u(x))``; adds EPE metrics.
     callback : callable, optional
         Gets the driver's progress :class:`~jacreg.schedule.Event` s.
+    reference_mask, matching_mask : ndarray of bool, shape (H, W), optional
+        True inside (:mod:`jacreg.core.masks`); the metrics are taken inside the
+        reference mask.
 
     Returns
     -------
     Registration
     """
     started = time.perf_counter()
-    outcome = run_schedule(reference, matching, config, callback=callback)
+    outcome = run_schedule(reference, matching, config, callback=callback,
+                           reference_mask=reference_mask, matching_mask=matching_mask)
     cycles = outcome.cycles
     original = identity_positions(reference.shape)
     final = cycles[-1].positions
@@ -74,6 +80,8 @@ def register_jacobian(
         cycle_classes=[c.classes for c in cycles],
         cycle_crossings=[c.crossings for c in cycles],
         snapshots=snapshots,
+        reference_mask=reference_mask,
+        matching_mask=matching_mask,
     )
     result.metrics = compute_metrics(
         result,

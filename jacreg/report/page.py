@@ -83,6 +83,8 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "epe_mean": "mean end-point error against the ground truth, px (10% border excluded)",
     "epe_identity": "the same for a zero field, px",
     "epe_ratio": "epe_mean / epe_identity (below 1: better than not moving)",
+    "mask_fraction": "share of the reference's pixels inside reference_mask (1 without one); "
+                     "the image figures and the EPE are taken inside it",
 }
 
 _STYLE = """

@@ -172,7 +172,8 @@ def _inputs(sweep: Sweep, points: Sequence[GridPoint]) -> list[str | Path]:
             config = resolve_point(sweep, point, Path("."))
         except ConfigError:  # recorded as the point's failure later
             continue
-        inputs += [config[k] for k in ("reference", "matching", "ground_truth") if config.get(k)]
+        inputs += [config[k] for k in ("reference", "matching", "ground_truth", "reference_mask",
+                                       "matching_mask") if config.get(k)]
     return inputs
 
 

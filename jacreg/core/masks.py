@@ -1,0 +1,100 @@
+"""Masks of the reference and matching images (elastix's fixed and moving masks).
+
+A mask is a bool ``(H, W)`` array of its image, True inside. What lies outside
+the masks must not influence the result inside. jacreg ensures this in three
+places:
+
+1. Before any preprocessing, every outside pixel of an image is replaced by
+   the value of its nearest inside pixel (:func:`fill_outside`), so that the
+   Perona–Malik diffusion, the blur passes, the pyramid's area averaging and
+   the gradients only ever see values derived from inside pixels.
+2. The forces come only from inside. Nodes whose original pixel lies outside
+   the matching mask take no own step (they follow the regularization:
+   :attr:`jacreg.core.objectives.NodeFeatures.passive`, and their information
+   weight is 0); positions outside the reference mask exert no force: the
+   reference gradient, its scale and its derivatives are 0 there
+   (:func:`restrict_reference`), so neither the gradient cost nor the
+   intensity terms pull a node there. The statistics of the ``mi`` and
+   ``ncc`` similarity terms are taken over the nodes inside the matching mask.
+3. The metrics are computed over the reference mask only (:mod:`jacreg.result`).
+
+Masks are resized to the downsampled levels by area averaging and a threshold
+(:func:`level_mask`). A mask that is inside everywhere is the same as no mask
+(``None``) and leaves every result bit for bit unchanged.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+
+def as_mask(mask: np.ndarray | None) -> np.ndarray | None:
+    """``mask != 0`` as bool, or None when there is no mask or it is inside everywhere."""
+    if mask is None:
+        return None
+    inside = np.asarray(mask) != 0
+    return None if inside.all() else inside
+
+
+def fill_outside(image: np.ndarray, inside: np.ndarray | None) -> np.ndarray:
+    """``image`` with each outside pixel replaced by the value of its nearest inside pixel.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+    inside : ndarray of bool, shape (H, W), or None
+        True inside; None returns ``image`` itself.
+
+    Returns
+    -------
+    ndarray, shape (H, W)
+        A new array (the input is not changed); the inside pixels keep their values.
+        The filled values depend on the inside pixels only, so whatever lay
+        outside cannot reach the preprocessing.
+    """
+    if inside is None:
+        return image
+    # for every pixel, the row and column of the nearest inside pixel (distance 0 inside)
+    _, (rows, cols) = ndimage.distance_transform_edt(~inside, return_indices=True)
+    return np.asarray(image)[rows, cols]
+
+
+def level_mask(inside: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:
+    """The mask on a level of ``shape`` (area-averaged, inside where at least half is).
+
+    A level whose threshold would leave no pixel inside keeps every pixel that
+    holds any inside part, so a small mask survives coarse levels.
+    """
+    if inside is None or inside.shape == tuple(shape):
+        return inside
+    fraction = cv2.resize(inside.astype(np.float32), (shape[1], shape[0]),
+                          interpolation=cv2.INTER_AREA)
+    level = fraction >= 0.5
+    return level if level.any() else fraction > 0
+
+
+def restrict_reference(values: np.ndarray, derivatives: np.ndarray,
+                       inside: np.ndarray | None) -> None:
+    """Zero the reference fields' gradient channels outside ``inside``, in place.
+
+    ``values`` holds ``(G_x, G_y, R, s)`` and ``derivatives`` the gradients of
+    ``G_x, G_y`` (:class:`jacreg.core.objectives.ReferenceFields`). With ``G``,
+    ``s`` and their derivatives 0, a position outside the reference mask gives
+    no gradient cost force and no intensity-term force (both are products with
+    ``G`` or its derivatives), whatever the objective and similarity term. The
+    intensity ``R`` is kept (it is the filled one, :func:`fill_outside`).
+    """
+    if inside is None:
+        return
+    outside = ~inside
+    values[outside, 0] = 0.0
+    values[outside, 1] = 0.0
+    values[outside, 3] = 0.0
+    derivatives[outside] = 0.0
+
+
+def node_weights(inside: np.ndarray | None) -> np.ndarray | None:
+    """float64 weights (1 inside, 0 outside) of the nodes in the similarity statistics."""
+    return None if inside is None else inside.astype(np.float64)
