@@ -178,7 +178,8 @@ def validate(config: Path, overrides: tuple[str, ...]) -> None:
         return
     if "sweep" not in load_yaml(config):
         resolved = load_config(config, list(overrides))
-        check_input_files(resolved.reference, resolved.matching, resolved.ground_truth)
+        check_input_files(resolved.reference, resolved.matching, resolved.ground_truth,
+                          resolved.reference_mask, resolved.matching_mask)
         click.echo(dump_yaml(resolved), nl=False)
         return
     from .sweep import grid_points, load_sweep, resolve_point
@@ -189,7 +190,8 @@ def validate(config: Path, overrides: tuple[str, ...]) -> None:
         try:
             point_config = resolve_point(sweep, point, Path("."))
             check_input_files(*(point_config[key] for key in
-                                ("reference", "matching", "ground_truth")))
+                                ("reference", "matching", "ground_truth", "reference_mask",
+                                 "matching_mask")))
         except UsageError as exc:
             raise type(exc)(f"grid point {point.run_id}: {exc}") from None
     click.echo(dump_yaml(resolve(sweep.run, list(overrides), base_dir=sweep.base_dir)), nl=False)
@@ -207,7 +209,8 @@ def _validate_batch(config: Path) -> None:
             if isinstance(frame_config, UsageError):
                 raise frame_config
             # a frame's reference is `reference` or an earlier frame, each checked as itself
-            check_input_files(configs[0]["reference"], frame, frame_config["ground_truth"])
+            check_input_files(configs[0]["reference"], frame, frame_config["ground_truth"],
+                              frame_config["reference_mask"], frame_config["matching_mask"])
         except UsageError as exc:
             raise type(exc)(f"frame {run_id}: {exc}") from None
     first = configs[0]

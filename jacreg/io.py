@@ -138,9 +138,11 @@ def _image_file(path: Path, name: str) -> None:
 
 
 def check_input_files(reference: str | None, matching: str | None,
-                      ground_truth: str | None = None) -> None:
-    """Refuse image (and ground-truth) paths that do not name existing files (None: not set)."""
-    for path, name in ((reference, "reference"), (matching, "matching")):
+                      ground_truth: str | None = None, reference_mask: str | None = None,
+                      matching_mask: str | None = None) -> None:
+    """Refuse image (ground-truth, mask) paths that do not name existing files (None: not set)."""
+    for path, name in ((reference, "reference"), (matching, "matching"),
+                       (reference_mask, "reference mask"), (matching_mask, "matching mask")):
         if path is not None:
             _image_file(Path(path), name)
     if ground_truth is not None and not Path(ground_truth).is_file():

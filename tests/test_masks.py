@@ -292,3 +292,23 @@ def test_weighted_statistics_equal_those_of_the_inside_nodes():
     plain.update(warped)
     ones.update(warped)
     np.testing.assert_allclose(ones.cost, plain.cost, atol=1e-6)
+
+
+def test_the_pictures_outline_the_reference_mask(tmp_path):
+    from jacreg.report.folder import picture_jobs
+
+    reference, matching, _ = _pair()
+    result = _register(reference, matching, QUICK, reference_mask=DISK)
+    plain = _register(reference, matching, QUICK)
+    for run, name in ((result, "masked"), (plain, "plain")):
+        folder = tmp_path / name
+        folder.mkdir()
+        for names, draw in picture_jobs(run):
+            if names == ("checkerboard.png",):
+                draw(folder)
+    board = cv2.imread(str(tmp_path / "masked" / "checkerboard.png"), cv2.IMREAD_COLOR)
+    cyan = np.all(board == (255, 255, 0), axis=-1)
+    # the outline runs around the disk: about its circumference (2 pi 11 px, 8x enlarged)
+    assert 0.5 * 2 * np.pi * 11 * 8 < cyan.sum() < 2 * 2 * np.pi * 11 * 8
+    plain_board = cv2.imread(str(tmp_path / "plain" / "checkerboard.png"), cv2.IMREAD_UNCHANGED)
+    assert plain_board.ndim == 2  # no mask: the gray picture as before

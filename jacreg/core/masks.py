@@ -15,7 +15,9 @@ places:
    reference gradient, its scale and its derivatives are 0 there
    (:func:`restrict_reference`), so neither the gradient cost nor the
    intensity terms pull a node there. The statistics of the ``mi`` and
-   ``ncc`` similarity terms are taken over the nodes inside the matching mask.
+   ``ncc`` similarity terms are taken over the nodes inside the matching mask
+   whose positions read the inside of the reference mask (``s > 0`` there,
+   :meth:`jacreg.core.similarity.SimilarityState.update`).
 3. The metrics are computed over the reference mask only (:mod:`jacreg.result`).
 
 Masks are resized to the downsampled levels by area averaging and a threshold

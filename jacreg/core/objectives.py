@@ -56,6 +56,7 @@ class ReferenceFields:
 
     values: np.ndarray  # (H, W, 4) float32
     derivatives: np.ndarray  # (H, W, 4) float32
+    masked: bool = False  # restricted to a reference mask: s = 0 outside it (core.masks)
 
 
 @dataclass(frozen=True)
@@ -128,7 +129,7 @@ def reference_fields(reference: np.ndarray, config: StepSettings,
     derivatives[..., 1], derivatives[..., 0] = np.gradient(g_x)  # d/dy, d/dx
     derivatives[..., 3], derivatives[..., 2] = np.gradient(g_y)
     restrict_reference(values, derivatives, inside)
-    return ReferenceFields(values, derivatives)
+    return ReferenceFields(values, derivatives, masked=inside is not None)
 
 
 #: ``w_info = |gM| / |d|`` in 8-bit units relative to the [0, 1] scale: ``|gM|`` grows
@@ -200,7 +201,10 @@ def evaluate(
     direction = np.empty((*shape, 2), dtype=np.float32)
     det = cost = free = None
     if nodes.similarity is not None:  # global / windowed statistics: once per evaluation
-        nodes.similarity.update(fields.values[..., 2], sample(fields.values, positions)[..., 2])
+        sampled = sample(fields.values, positions)
+        # with a reference mask, only the nodes whose position reads some inside (s > 0) count
+        nodes.similarity.update(fields.values[..., 2], sampled[..., 2],
+                                sampled[..., 3] > 0 if fields.masked else None)
     for rows in row_bands(shape):
         part = evaluate_rows(fields, nodes, rows, positions[rows], config,
                              direction_only=direction_only)

@@ -51,9 +51,21 @@ FLAT_VARIANCE = 1e-10
 class SimilarityState:
     """A similarity term prepared for one cycle: the matching side fixed, the reference warped."""
 
-    def update(self, warped: np.ndarray) -> None:
-        """Recompute the statistics with the warped reference ``W = R(p)`` at every node."""
+    def update(self, warped: np.ndarray, inside: np.ndarray | None = None) -> None:
+        """Recompute the statistics with the warped reference ``W = R(p)`` at every node.
+
+        ``inside`` (bool (H, W), optional): the nodes whose position lies inside the
+        reference mask; only they (and those of weight > 0) enter the statistics.
+        """
         raise NotImplementedError
+
+    def node_weights(self, inside: np.ndarray | None) -> np.ndarray | None:
+        """The nodes' weights of one update: the matching mask's times ``inside``."""
+        weights = getattr(self, "weights", None)
+        if inside is None:
+            return weights
+        inside = inside.astype(np.float64)
+        return inside if weights is None else inside * weights
 
     def term(self, rows: slice, warped: np.ndarray, direction_only: bool
              ) -> tuple[np.ndarray | None, np.ndarray]:
@@ -144,10 +156,10 @@ class MutualInformationState(SimilarityState):
         self.pointwise = self.slope = None
         self.value = 0.0
 
-    def update(self, warped: np.ndarray) -> None:
+    def update(self, warped: np.ndarray, inside: np.ndarray | None = None) -> None:
         w_index, w_frac = hat_weights(warped, self.low, self.high, self.bins)
         joint = joint_histogram(w_index, w_frac, self.m_index, self.m_frac, self.bins,
-                                self.weights)
+                                self.node_weights(inside))
         self.value = mutual_information(joint)
         p_w, p_m = joint.sum(axis=1), joint.sum(axis=0)
         log_joint = np.log(np.maximum(joint, TINY))
@@ -221,10 +233,14 @@ class CrossCorrelationState(SimilarityState):
                                 - self.m_mean ** 2, 0.0)
         self.cost = self.coefficient = self.ratio = self.w_mean = None
 
-    def update(self, warped: np.ndarray) -> None:
+    def update(self, warped: np.ndarray, inside: np.ndarray | None = None) -> None:
         warped = np.asarray(warped, np.float64)
         r = self.radius
-        weights = self.weights
+        weights = self.node_weights(inside)
+        if inside is not None:  # the windows' members change with the positions
+            self.m_mean = window_mean(self.matching, r, weights)
+            self.m_var = np.maximum(window_mean(self.matching ** 2, r, weights)
+                                    - self.m_mean ** 2, 0.0)
         w_mean = window_mean(warped, r, weights)
         w_var = np.maximum(window_mean(warped ** 2, r, weights) - w_mean ** 2, 0.0)
         cross = window_mean(warped * self.matching, r, weights) - w_mean * self.m_mean
@@ -283,14 +299,18 @@ class LazyState:
         self.weights = weights  # nodes' weights (matching mask), see Similarity.prepare
         self.state: SimilarityState | None = None
 
-    def update(self, reference: np.ndarray, warped: np.ndarray) -> None:
-        """Prepare (once, from ``reference``) and recompute with ``warped``."""
+    def update(self, reference: np.ndarray, warped: np.ndarray,
+               inside: np.ndarray | None = None) -> None:
+        """Prepare (once, from ``reference``) and recompute with ``warped`` (and ``inside``)."""
         if self.state is None:
             self.state = (self.similarity.prepare(reference, self.matching, self.config)
                           if self.weights is None else
                           self.similarity.prepare(reference, self.matching, self.config,
                                                   self.weights))
-        self.state.update(warped)
+        if inside is None:
+            self.state.update(warped)
+        else:
+            self.state.update(warped, inside)
 
     def term(self, rows, warped, direction_only):
         """See :meth:`SimilarityState.term`."""

@@ -75,6 +75,8 @@ def picture_jobs(result: Registration) -> list[tuple[tuple[str, ...], Callable]]
     """
     ref, warped, covered = result.reference, result.warped, result.rendering.covered
     scale: dict[str, float] = {}
+    # the reference mask's outline on the pictures of the reference frame (none: as before)
+    outline = {} if result.reference_mask is None else {"outline": result.reference_mask}
 
     def difference_scale() -> dict[str, float]:
         """One colour scale for both differences (measured on what is drawn), computed once.
@@ -92,15 +94,17 @@ def picture_jobs(result: Registration) -> list[tuple[tuple[str, ...], Callable]]
         (("difference_before.png",), lambda f: plot_difference(
             f / "difference_before.png", absolute_difference(ref, result.matching),
             difference_scale()["vmax"],
-            f"|R - M| before registration, mean {difference_scale()['before']:.4f}")),
+            f"|R - M| before registration, mean {difference_scale()['before']:.4f}",
+            **outline)),
         (("difference.png",), lambda f: plot_difference(
             f / "difference.png", absolute_difference(ref, warped), difference_scale()["vmax"],
             f"|R - warped| after registration, mean {difference_scale()['after']:.4f}; "
-            "grey: not covered", covered)),
+            "grey: not covered", covered, **outline)),
         (("grid.png",), lambda f: plot_grid(f / "grid.png", result.reference_pre, result.final)),
         (("sad.png",), lambda f: plot_curves(f / "sad.png", result.history)),
         (("checkerboard.png",), lambda f: write_image_picture(
-            f / "checkerboard.png", checkerboard(display_image(ref), display_image(warped)))),
+            f / "checkerboard.png", checkerboard(display_image(ref), display_image(warped)),
+            **outline)),
         (("field.png",), lambda f: plot_field(f / "field.png", result.field)),
         (("map_jacobian.png",), lambda f: plot_map_jacobian(f / "map_jacobian.png",
                                                             result.field)),

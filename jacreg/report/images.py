@@ -169,11 +169,37 @@ def shared_vmax(*differences: np.ndarray, percentile: float = 99.5) -> float:
     return max([1.0 / 255.0, *tops])
 
 
+#: Colour of a mask's outline (``reference_mask``) on the pictures: cyan, (B, G, R) for OpenCV.
+OUTLINE_COLOUR, OUTLINE_BGR = "cyan", (255, 255, 0)
+
+
+def draw_outline(ax, mask: np.ndarray) -> None:
+    """The outline of ``mask`` (bool, full size) on ``ax``, in full-size pixel coordinates."""
+    shown = display_image(mask)
+    (h, w), (rows, cols) = mask.shape, shown.shape
+    xs = (np.arange(cols) + 0.5) * (w / cols) - 0.5  # display pixel centres, full-size units
+    ys = (np.arange(rows) + 0.5) * (h / rows) - 0.5
+    ax.contour(xs, ys, shown, levels=[0.5], colors=OUTLINE_COLOUR, linewidths=0.8)
+
+
+def outline_pixels(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The pixels of a ``shape`` raster on the edge of ``mask`` (inside, next to outside)."""
+    from scipy import ndimage
+
+    inside = (display_image(mask) >= 0.5).astype(np.uint8)
+    if inside.shape != tuple(shape):
+        inside = cv2.resize(inside, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+    inside = inside.astype(bool)
+    return inside & ~ndimage.binary_erosion(inside, border_value=1)
+
+
 def plot_difference(path: Path, difference: np.ndarray, vmax: float, title: str,
-                    covered: np.ndarray | None = None) -> None:
+                    covered: np.ndarray | None = None,
+                    outline: np.ndarray | None = None) -> None:
     """An absolute difference image on the colour scale ``[0, vmax]``, with its colour bar.
 
-    Pixels outside ``covered`` (no deformed triangle reaches them) are grey.
+    Pixels outside ``covered`` (no deformed triangle reaches them) are grey;
+    ``outline`` (a mask) is drawn as a cyan line.
     """
     shown = display_image(difference).astype(np.float32)
     if covered is not None:
@@ -184,6 +210,8 @@ def plot_difference(path: Path, difference: np.ndarray, vmax: float, title: str,
     art = ax.imshow(shown, cmap=cmap, vmin=0, vmax=vmax, interpolation="nearest",
                     extent=image_extent(difference.shape))
     image_axes(ax, difference.shape)
+    if outline is not None:
+        draw_outline(ax, outline)
     fig.colorbar(art, ax=ax, fraction=0.046, pad=0.03, label="absolute difference (0..1 scale)")
     ax.set_title(title, fontsize=9)
     save_figure(fig, path)
@@ -196,8 +224,16 @@ def colormap(name: str, bad: str | None = None):
     return cmap.with_extremes(bad=bad) if bad is not None else cmap
 
 
-def write_image_picture(path: Path, image: np.ndarray) -> None:
-    """A gray [0, 1] image as a display-sized PNG (no axes): enlarged or averaged down."""
+def write_image_picture(path: Path, image: np.ndarray, outline: np.ndarray | None = None
+                        ) -> None:
+    """A gray [0, 1] image as a display-sized PNG (no axes): enlarged or averaged down.
+
+    With ``outline`` (a mask of the image's size) its edge is drawn in cyan (a colour PNG).
+    """
     shown = display_image(np.asarray(image, dtype=np.float32))
-    if not cv2.imwrite(str(path), np.clip(np.rint(shown * 255.0), 0, 255).astype(np.uint8)):
+    gray = np.clip(np.rint(shown * 255.0), 0, 255).astype(np.uint8)
+    if outline is not None:
+        gray = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+        gray[outline_pixels(outline, shown.shape[:2])] = OUTLINE_BGR
+    if not cv2.imwrite(str(path), gray):
         raise OSError(f"cannot write {path}")
