@@ -312,3 +312,21 @@ def test_the_pictures_outline_the_reference_mask(tmp_path):
     assert 0.5 * 2 * np.pi * 11 * 8 < cyan.sum() < 2 * 2 * np.pi * 11 * 8
     plain_board = cv2.imread(str(tmp_path / "plain" / "checkerboard.png"), cv2.IMREAD_UNCHANGED)
     assert plain_board.ndim == 2  # no mask: the gray picture as before
+
+
+def test_a_sweep_passes_the_mask_keys_through(write_config, tmp_path):
+    from jacreg.sweep import grid_points, load_sweep, resolve_point
+
+    config = write_config({**sample_paths("elastic"), "reference_mask": "r.png",
+                           "sweep": {"matching_mask": ["a.png", "b.png"]}})
+    sweep = load_sweep(config)
+    resolved = [resolve_point(sweep, point, tmp_path / "out") for point in grid_points(sweep)]
+    assert [c["matching_mask"] for c in resolved] == [str(tmp_path / "a.png"),
+                                                      str(tmp_path / "b.png")]
+    assert {c["reference_mask"] for c in resolved} == {str(tmp_path / "r.png")}
+
+
+def test_validate_checks_that_the_masks_exist(masked_config):
+    result = CliRunner().invoke(main, ["validate", str(masked_config())])
+    assert result.exit_code == 2
+    assert "reference mask image not found" in result.output
