@@ -13,7 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 ApplyTo = Literal["both", "reference", "matching", "none"]
 Mode = Literal["global", "local-rigid", "local-non-rigid"]
-Method = Literal["jacobian", "opencv-dis", "opencv-farneback", "simpleitk-demons"]
+Method = Literal["jacobian", "opencv-dis", "opencv-farneback", "simpleitk-demons",
+                 "simpleitk-bspline"]
 Prealign = Literal["none", "translation", "rigid", "similarity", "affine"]
 
 #: The thesis's determinant threshold of 1 on a 0..255 scale, on the [0, 1] scale used here.

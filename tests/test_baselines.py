@@ -39,7 +39,7 @@ def shifted_pair():
 
 
 def needs(method: str) -> None:
-    if method == "simpleitk-demons":
+    if method.startswith("simpleitk-"):
         pytest.importorskip("SimpleITK")
 
 

@@ -28,7 +28,7 @@ from ..errors import ConfigError, JacregWarning
 from ..io import check_field, check_pair
 from ..result import Registration, compute_metrics
 from ..schedule import Callback
-from .baselines import demons_flow, dis_flow, farneback_flow, register_flow
+from .baselines import bspline_flow, demons_flow, dis_flow, farneback_flow, register_flow
 from .jacobian import register_jacobian
 
 #: A registration method (see the module docstring for the signature).
@@ -40,6 +40,7 @@ METHODS: dict[str, Method] = {
     "opencv-dis": functools.partial(register_flow, dis_flow),
     "opencv-farneback": functools.partial(register_flow, farneback_flow),
     "simpleitk-demons": functools.partial(register_flow, demons_flow),
+    "simpleitk-bspline": functools.partial(register_flow, bspline_flow),
 }
 
 

@@ -34,6 +34,19 @@ Methods and their fixed settings
     iterations per level, the displacement field smoothed by a Gaussian of 1.5 px of
     each level (see :data:`DEMONS`). Its output field maps points of the fixed image
     (the reference) into the moving image (the matching), which is the convention above.
+``simpleitk-bspline``
+    SimpleITK's ``ImageRegistrationMethod`` with a cubic B-spline transform, Mattes mutual
+    information and the LBFGSB optimizer, the elastix-style baseline for pairs of different
+    contrast (see :data:`BSPLINE` and :func:`bspline_flow`): a control mesh of side / 32
+    cells per axis (at least 1; 4 x 4 at 128 px), ``min(50, side / 2)`` histogram bins,
+    every pixel sampled (no random sampling: deterministic up to the rounding of
+    multi-threaded sums), a 3-level pyramid
+    of shrink factors 4, 2, 1 with Gaussian smoothing of 2, 1, 0 px (levels whose side would
+    fall below 8 px are left out), at most 100 LBFGSB iterations per level. Measured on the
+    128 px samples (phantom_rot10, elastic, template_shift and three multi-modal pairs):
+    side / 32 cells gave a mean EPE ratio of 0.38 (mono-modal) and 0.44 (multi-modal) in
+    40 s against 0.49 and 0.39 in 64 s for side / 16; sampling 25 % of the pixels was 3-4x
+    faster but worse (0.58, 0.54); 300 iterations or a tolerance of 1e-8 changed nothing.
 """
 
 from __future__ import annotations
@@ -62,6 +75,11 @@ FARNEBACK = {"pyr_scale": 0.5, "winsize": 15, "iterations": 5, "poly_n": 7, "pol
 
 #: Settings of the multi-resolution fast symmetric forces demons.
 DEMONS = {"factors": (8, 4, 2, 1), "iterations": 100, "sigma_px": 1.5, "min_side": 16}
+
+#: Settings of the B-spline / Mattes MI / LBFGSB registration (:func:`bspline_flow`).
+BSPLINE = {"cells_per_px": 1 / 32, "max_bins": 50, "factors": (4, 2, 1),
+           "sigmas_px": (2.0, 1.0, 0.0), "min_side": 8, "iterations": 100,
+           "gradient_tolerance": 1e-5, "corrections": 5, "evaluations": 1000}
 
 #: Fixed-point iterations of :func:`invert_field`.
 INVERSION_ITERATIONS = 20
@@ -112,12 +130,12 @@ def farneback_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
     return Flow(flow.astype(np.float32), 0, time.perf_counter() - started)
 
 
-def _simpleitk():
+def _simpleitk(method: str = "simpleitk-demons"):
     try:
         import SimpleITK as sitk
     except ImportError:
         raise MissingExtraError(
-            "method simpleitk-demons needs SimpleITK: pip install 'jacreg[baselines]'"
+            f"method {method} needs SimpleITK: pip install 'jacreg[baselines]'"
         ) from None
     return sitk
 
@@ -159,11 +177,66 @@ def demons_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
     return Flow(out, iterations, time.perf_counter() - started)
 
 
+def bspline_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
+    """B-spline registration by Mattes mutual information (SimpleITK), settings :data:`BSPLINE`.
+
+    The transform maps points of the fixed image (the reference) into the moving image
+    (the matching); sampled on the reference grid by ``TransformToDisplacementField``
+    it is the displacement of the module's convention (unit spacing, zero origin).
+    Every pixel enters the metric (no random sampling), so two runs give the same field
+    up to the rounding of ITK's multi-threaded sums (differences of about 1e-7 px).
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W), float on [0, 1]
+        The pair; any intensity relation (MI compares joint histograms).
+
+    Returns
+    -------
+    Flow
+        With ``iterations`` the number of LBFGSB iterations over all levels.
+    """
+    sitk = _simpleitk("simpleitk-bspline")
+    started = time.perf_counter()
+    p = BSPLINE
+    fixed = sitk.GetImageFromArray(np.asarray(reference, dtype=np.float64))
+    moving = sitk.GetImageFromArray(np.asarray(matching, dtype=np.float64))
+    side = min(reference.shape)
+    levels = [(f, s) for f, s in zip(p["factors"], p["sigmas_px"], strict=True)
+              if side // f >= p["min_side"]] or [(1, 0.0)]
+    cells = max(int(side * p["cells_per_px"]), 1)
+    method = sitk.ImageRegistrationMethod()
+    # fewer bins on small images: 32 px has 1024 pixels for the joint histogram
+    method.SetMetricAsMattesMutualInformation(numberOfHistogramBins=min(p["max_bins"],
+                                                                        side // 2))
+    method.SetMetricSamplingStrategy(method.NONE)
+    method.SetInterpolator(sitk.sitkLinear)
+    method.SetOptimizerAsLBFGSB(gradientConvergenceTolerance=p["gradient_tolerance"],
+                                numberOfIterations=p["iterations"],
+                                maximumNumberOfCorrections=p["corrections"],
+                                maximumNumberOfFunctionEvaluations=p["evaluations"])
+    method.SetShrinkFactorsPerLevel([f for f, _ in levels])
+    method.SetSmoothingSigmasPerLevel([s for _, s in levels])
+    method.SmoothingSigmasAreSpecifiedInPhysicalUnitsOn()
+    transform = sitk.BSplineTransformInitializer(fixed, [cells, cells], 3)
+    method.SetInitialTransform(transform, inPlace=True)
+    iterations = [0]
+    method.AddCommand(sitk.sitkIterationEvent,
+                      lambda: iterations.__setitem__(0, iterations[0] + 1))
+    result = method.Execute(fixed, moving)
+    field = sitk.TransformToDisplacementField(result, sitk.sitkVectorFloat64, fixed.GetSize(),
+                                              fixed.GetOrigin(), fixed.GetSpacing(),
+                                              fixed.GetDirection())
+    out = sitk.GetArrayFromImage(field).astype(np.float32)
+    return Flow(out, iterations[0], time.perf_counter() - started)
+
+
 #: Solver of each ``method:`` value other than ``jacobian``.
 SOLVERS: dict[str, Callable[[np.ndarray, np.ndarray], Flow]] = {
     "opencv-dis": dis_flow,
     "opencv-farneback": farneback_flow,
     "simpleitk-demons": demons_flow,
+    "simpleitk-bspline": bspline_flow,
 }
 
 
@@ -259,7 +332,7 @@ def register_flow(
     Raises
     ------
     MissingExtraError
-        For ``simpleitk-demons`` without SimpleITK installed.
+        For ``simpleitk-demons`` or ``simpleitk-bspline`` without SimpleITK installed.
     RunError
         If the solver's field holds NaN or infinite values.
     """
