@@ -375,9 +375,14 @@ def photo(x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
     return sample_photo(photo_gray(), x, y, size)
 
 
-def sample_photo(source: np.ndarray, x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
-    """:func:`photo` of any one-channel version ``source`` of the photograph (float32)."""
-    left, top, side = PHOTO_CROP
+def sample_photo(source: np.ndarray, x: np.ndarray, y: np.ndarray, size: int,
+                 crop: tuple[int, int, int] = PHOTO_CROP) -> np.ndarray:
+    """:func:`photo` of any one-channel version ``source`` of the photograph (float32).
+
+    ``crop`` (left, top, side in the source's pixels) is the square the image covers;
+    other real images pass their own.
+    """
+    left, top, side = crop
     scale = side / size  # photo pixels per image pixel
     sigma = scale / SUPERSAMPLING
     if sigma > 0.5:
@@ -512,12 +517,14 @@ def elastic(size: int) -> tuple[Transform, Transform]:
     return forward, inverse
 
 
-def similarity_elastic(angle_deg: float, scale: float, size: int) -> tuple[Transform, Transform]:
+def similarity_elastic(angle_deg: float, scale: float, size: int,
+                       elastic_px: float = SIMILARITY_ELASTIC_PX) -> tuple[Transform, Transform]:
     """``T(x) = S(x + e(x))``: a small elastic part ``e``, then a similarity ``S``.
 
     ``S`` rotates by ``angle_deg`` clockwise as displayed and scales by ``scale`` about
     the image centre ``((size - 1) / 2, (size - 1) / 2)``; ``e`` is the field of
-    :func:`elastic` scaled to ``SIMILARITY_ELASTIC_PX`` (at ``REFERENCE_SIZE``).
+    :func:`elastic` scaled to ``elastic_px`` (at ``REFERENCE_SIZE``; by default
+    ``SIMILARITY_ELASTIC_PX``).
 
     Returns
     -------
@@ -528,7 +535,7 @@ def similarity_elastic(angle_deg: float, scale: float, size: int) -> tuple[Trans
     cos, sin = np.cos(np.deg2rad(angle_deg)), np.sin(np.deg2rad(angle_deg))
     gx, gy = pixel_grid(size)
     rx, ry = elastic_raw(gx, gy, size)
-    gain = scale_px(SIMILARITY_ELASTIC_PX, size) / np.hypot(rx, ry).max()
+    gain = scale_px(elastic_px, size) / np.hypot(rx, ry).max()
 
     def displacement(x, y):
         dx, dy = elastic_raw(x, y, size)
@@ -592,6 +599,8 @@ def pair_definition(name: str, size: int) -> tuple[Image, tuple[Transform, Trans
         return template, translation(TEMPLATE_SHIFT_PX, size)
     if name == "photo_translation":
         return photo, translation(TRANSLATION_PX, size)
+    if name in REAL_PAIRS:
+        return real_image(name.split("_", 1)[0]), real_motion(size)
     raise ValueError(f"unknown pair {name!r}; expected one of {PAIRS}")
 
 
@@ -612,7 +621,7 @@ def make_pair(name: str, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     field : ndarray, shape (size, size, 2), float32
         ``(dx, dy)`` with ``reference(x) = matching(x + field(x))``.
     """
-    if name in MULTIMODAL_DESCRIPTIONS:
+    if name in MULTIMODAL_DESCRIPTIONS or name in REAL_MULTIMODAL_DESCRIPTIONS:
         return multimodal_pair(name, size)[:3]
     image, (forward, inverse) = pair_definition(name, size)
     reference = quantize(render(image, size))
@@ -697,8 +706,10 @@ def manifest_entry(size: int, name: str, prefix: str = "") -> dict:
         "reference": f"{rel}/reference.png",
         "matching": f"{rel}/matching.png",
         "field": f"{rel}/field.npy",
-        "description": {**DESCRIPTIONS, **PREALIGN_DESCRIPTIONS, **MULTIMODAL_DESCRIPTIONS}[name],
-        "modality": "multi" if name in MULTIMODAL_DESCRIPTIONS else "mono",
+        "description": {**DESCRIPTIONS, **PREALIGN_DESCRIPTIONS, **MULTIMODAL_DESCRIPTIONS,
+                        **REAL_DESCRIPTIONS, **REAL_MULTIMODAL_DESCRIPTIONS}[name],
+        "modality": "multi" if is_multimodal(name) else "mono",
+        "source": "real" if name in REAL_SOURCE_PAIRS else "synthetic",
     }
 
 
@@ -721,11 +732,11 @@ def write_set(out_dir: Path, sizes: tuple[int, ...], pairs: tuple[str, ...]) -> 
     """Generate, check and write ``pairs`` at ``sizes`` and their ``manifest.json``."""
     manifest = []
     for size in sizes:
-        extra = MULTIMODAL_PAIRS if pairs == PAIRS and size in MULTIMODAL_SIZES else ()
+        extra = extra_pairs(size) if pairs == PAIRS else ()
         for name in pairs + extra:
             reference, matching, field = make_pair(name, size)
             # a multi-modal pair is checked in the matching's modality (its companion)
-            companion = multimodal_pair(name, size)[3] if name in MULTIMODAL_PAIRS else reference
+            companion = multimodal_pair(name, size)[3] if is_multimodal(name) else reference
             raw = check_pair(companion, matching, field)
             smooth = check_pair(companion, matching, field, sigma=1.0)
             max_u = float(np.hypot(field[..., 0], field[..., 1]).max())
@@ -787,8 +798,8 @@ MULTIMODAL_DESCRIPTIONS = {
 MULTIMODAL_PAIRS = tuple(MULTIMODAL_DESCRIPTIONS)
 """Names of the multi-modal pairs (manifest ``"modality": "multi"``)."""
 
-MULTIMODAL_SIZES = (32, 64, 128)
-"""Sizes of the multi-modal pairs (not 256 px: the samples folder stays small)."""
+MULTIMODAL_SIZES = (32, 64, 128, 256)
+"""Sizes of the multi-modal pairs."""
 
 
 def bias_field(size: int) -> np.ndarray:
@@ -831,6 +842,12 @@ def multimodal_pair(name: str, size: int
     companion : ndarray, shape (size, size), uint8
         What the reference looks like in the matching image's contrast (for the checks).
     """
+    if name in REAL_MULTIMODAL_DESCRIPTIONS:
+        forward, inverse = real_motion(size)
+        ref_image, mat_image = (real_image(source) for source in HISTOLOGY_STAINS)
+        companion = quantize(render(mat_image, size))
+        return (quantize(render(ref_image, size)), quantize(render(mat_image, size, inverse)),
+                field_from_transform(forward, size), companion)
     if name == "photo_channels":
         forward, inverse = elastic(size)
         ref_image, mat_image = (photo_channel(c) for c in PHOTO_CHANNELS)
@@ -845,6 +862,113 @@ def multimodal_pair(name: str, size: int
     bias = bias_field(size) if remap == "t2bias" else 1.0  # in the matching's frame
     return (quantize(render(image, size)), quantize(bias * render(other, size, inverse)),
             field_from_transform(forward, size), quantize(bias * render(other, size)))
+
+
+# ---------------------------------------------------------------------------
+# Pairs from real images that installed packages ship: a medical slice and a histology image
+
+#: Where each real image comes from: (package, file in its bundled data).
+REAL_FILES = {"mri": ("matplotlib", "s1045.ima.gz"), "histology": ("scikit-image", "ihc.png")}
+
+#: Crop of each real source (left column, top row, side, in the source's pixels): all of it.
+REAL_CROPS = {"mri": (0, 0, 256), "histology": (0, 0, 512)}
+
+REAL_ROTATION_DEG = 3.0
+"""Rotation (clockwise as displayed) of the real-image pairs, after the elastic bumps."""
+
+REAL_SIZES = (64, 128, 256)
+"""Sizes of the real-image pairs (at 32 px little of either image's structure is left)."""
+
+HISTOLOGY_STAINS = ("hematoxylin", "dab")
+"""Stains of ``histology_stains`` after colour deconvolution: reference, matching."""
+
+_MOTION = (f"matching deformed by the elastic bumps (max 2 px at 32 px, scaled with size/32), "
+           f"then rotated {REAL_ROTATION_DEG:g} deg clockwise about the image centre")
+REAL_DESCRIPTIONS = {
+    "mri_elastic": "MRI slice (matplotlib's sample s1045.ima.gz, 256 x 256 16-bit, whole "
+    f"slice); {_MOTION}.",
+    "histology_elastic": "Histology image (scikit-image's immunohistochemistry sample ihc.png, "
+    f"512 x 512 RGB, whole image, in gray); {_MOTION}.",
+}
+REAL_MULTIMODAL_DESCRIPTIONS = {
+    "histology_stains": "Two stains of one histology image (scikit-image's ihc.png, colour "
+    "deconvolution by skimage.color.rgb2hed): hematoxylin reference, DAB matching; "
+    f"{_MOTION}.",
+}
+REAL_PAIRS = tuple(REAL_DESCRIPTIONS)
+"""Mono-modal pairs made from real images, at ``REAL_SIZES``."""
+
+REAL_SOURCE_PAIRS = {"photo_translation", "photo_channels", *REAL_DESCRIPTIONS,
+                     *REAL_MULTIMODAL_DESCRIPTIONS}
+"""Pairs made from real images (manifest ``"source": "real"``); the rest are synthetic."""
+
+
+def is_multimodal(name: str) -> bool:
+    """Whether ``name`` is a multi-modal pair (manifest ``"modality": "multi"``)."""
+    return name in MULTIMODAL_DESCRIPTIONS or name in REAL_MULTIMODAL_DESCRIPTIONS
+
+
+def extra_pairs(size: int) -> tuple[str, ...]:
+    """Pairs written at ``size`` beside ``PAIRS``: real-image ones, then multi-modal ones."""
+    real = size in REAL_SIZES
+    return ((REAL_PAIRS if real else ()) + (MULTIMODAL_PAIRS if size in MULTIMODAL_SIZES else ())
+            + (tuple(REAL_MULTIMODAL_DESCRIPTIONS) if real else ()))
+
+
+def real_motion(size: int) -> tuple[Transform, Transform]:
+    """The real-image pairs' transform: the elastic bumps, then a small rotation."""
+    return similarity_elastic(REAL_ROTATION_DEG, 1.0, size, elastic_px=ELASTIC_MAX_PX)
+
+
+def _packaged_file(package: str, name: str) -> Path:
+    """Path of a data file that ``package`` ships (matplotlib's sample data, skimage's data)."""
+    if package == "matplotlib":
+        from matplotlib import cbook
+
+        return Path(cbook.get_sample_data(name, asfileobj=False))
+    try:
+        import skimage.data
+    except ImportError:
+        raise SystemExit("the histology pairs need scikit-image's bundled data: "
+                         "pip install 'jacreg[samples]' (a dev-only extra)") from None
+    return Path(skimage.data.__file__).parent / name
+
+
+def stretch(values: np.ndarray) -> np.ndarray:
+    """Percentiles 0.5 .. 99.5 of ``values`` mapped linearly onto 0..255 (float32, clipped)."""
+    low, high = np.percentile(values, (0.5, 99.5))
+    return np.clip(255.0 * (values - low) / (high - low), 0.0, 255.0).astype(np.float32)
+
+
+def real_source(kind: str) -> np.ndarray:
+    """One real source image on the 0..255 scale (float32): ``mri``, ``histology`` or a stain.
+
+    The MRI slice is 16-bit big-endian raw data (values 0..215), scaled by its maximum;
+    the histology image is turned gray with OpenCV's BT.601 weights; a stain is the
+    stretched channel of ``skimage.color.rgb2hed``.
+    """
+    if kind == "mri":
+        import gzip
+
+        raw = gzip.decompress(_packaged_file(*REAL_FILES["mri"]).read_bytes())
+        slice_ = np.frombuffer(raw, dtype=">u2").reshape(256, 256).astype(np.float32)
+        return 255.0 * slice_ / slice_.max()
+    colour = cv2.imread(str(_packaged_file(*REAL_FILES["histology"])), cv2.IMREAD_COLOR)
+    if colour is None:
+        raise OSError("could not read scikit-image's histology sample ihc.png")
+    if kind == "histology":
+        return cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    from skimage.color import rgb2hed  # dev-only: make samples, never the package or tests
+
+    stains = rgb2hed(cv2.cvtColor(colour, cv2.COLOR_BGR2RGB))
+    return stretch(stains[..., {"hematoxylin": 0, "eosin": 1, "dab": 2}[kind]])
+
+
+def real_image(kind: str) -> Image:
+    """The analytic image of a real source (``REAL_CROPS`` of its family, whole image)."""
+    source = real_source(kind)
+    crop = REAL_CROPS["mri" if kind == "mri" else "histology"]
+    return lambda x, y, size: sample_photo(source, x, y, size, crop=crop)
 
 
 if __name__ == "__main__":

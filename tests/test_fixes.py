@@ -67,7 +67,10 @@ MULTI_MODAL = {e["pair"] for e in json.loads((SAMPLES / "manifest.json").read_te
 GROUND_TRUTH = sorted(p.parent for p in SAMPLES.glob("*/*/field.npy")
                       if p.parts[-3] in {"32", "64", "128"} and p.parts[-2] not in MULTI_MODAL)
 #: The 128 px pairs take about 1.5 s each: part of make test, not of make test-fast.
-GROUND_TRUTH_MARKED = [pytest.param(f, marks=pytest.mark.slow) if f.parts[-2] == "128" else f
+#: So do the real-image pairs (from 64 px up; about 1.8 s each at 64 px).
+REAL_IMAGE_PAIRS = {"mri_elastic", "histology_elastic"}
+GROUND_TRUTH_MARKED = [pytest.param(f, marks=pytest.mark.slow)
+                       if f.parts[-2] == "128" or f.parts[-1] in REAL_IMAGE_PAIRS else f
                        for f in GROUND_TRUTH]
 
 
@@ -81,7 +84,9 @@ def test_defaults_beat_the_identity_without_folds(folder):
     assert result.metrics["fold_fraction"] == 0.0
 
 
-@pytest.mark.parametrize("folder", [f for f in GROUND_TRUTH if f.parts[-2] in {"32", "64"}],
+@pytest.mark.parametrize("folder", [pytest.param(f, marks=pytest.mark.slow)
+                                    if f.parts[-1] in REAL_IMAGE_PAIRS else f
+                                    for f in GROUND_TRUTH if f.parts[-2] in {"32", "64"}],
                          ids=lambda p: f"{p.parts[-2]}-{p.parts[-1]}")
 def test_smoothing_regularizer_alone_leaves_no_fold(folder):
     # the fold guard off: coherence comes from the Gaussian regularizer itself

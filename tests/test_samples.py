@@ -62,14 +62,47 @@ def make_samples():
     return module
 
 
-def test_manifest_lists_every_size_and_pair():
+def test_manifest_lists_every_size_and_pair(make_samples):
     keys = [(e["size"], e["pair"]) for e in MANIFEST]
     assert len(keys) == len(set(keys))
-    keys = [(e["size"], e["pair"]) for e in MONO]
-    sizes = {e["size"] for e in MONO}
-    pairs = {e["pair"] for e in MONO}
-    assert sizes == {32, 64, 128, 256}
-    assert len(keys) == len(sizes) * len(pairs)
+    keys = {(e["size"], e["pair"]) for e in MONO}
+    # the phantom pairs at every size, the real-image pairs from 64 px up
+    assert keys == ({(s, p) for s in (32, 64, 128, 256) for p in make_samples.PAIRS}
+                    | {(s, p) for s in (64, 128, 256) for p in make_samples.REAL_PAIRS})
+
+
+def test_manifest_names_the_source_of_every_pair(make_samples):
+    real = {e["pair"] for e in MANIFEST if e["source"] == "real"}
+    assert real == {"photo_translation", "photo_channels", "mri_elastic", "histology_elastic",
+                    "histology_stains"}
+    assert {e["source"] for e in MANIFEST} == {"real", "synthetic"}
+    stains = [e for e in MANIFEST if e["pair"] == "histology_stains"]
+    assert {e["size"] for e in stains} == {64, 128, 256}
+    assert {e["modality"] for e in stains} == {"multi"}
+
+
+@pytest.mark.parametrize("pair", ["mri_elastic", "histology_elastic", "histology_stains"])
+def test_generator_reproduces_committed_64px_real_pairs(make_samples, pair):
+    """The real-image pairs at 64 px (histology needs scikit-image, a dev-only extra)."""
+    if pair.startswith("histology"):
+        pytest.importorskip("skimage")
+    entry = next(e for e in MANIFEST if e["size"] == 64 and e["pair"] == pair)
+    reference, matching, field = make_samples.make_pair(pair, 64)
+    committed_ref, committed_mat, committed_field = load(entry)
+    np.testing.assert_array_equal(reference, committed_ref)
+    np.testing.assert_array_equal(matching, committed_mat)
+    np.testing.assert_allclose(field, committed_field, rtol=0, atol=1e-5)
+
+
+def test_real_pairs_rotate_and_deform(make_samples):
+    """Their field is the elastic bumps plus a 3 degree rotation (a mean curl)."""
+    field = load(next(e for e in MANIFEST if e["size"] == 128 and e["pair"] == "mri_elastic"))[2]
+    assert 7.0 < np.hypot(field[..., 0], field[..., 1]).max() < 9.0
+    dux_dy = np.gradient(field[..., 0].astype(np.float64), axis=0)
+    duy_dx = np.gradient(field[..., 1].astype(np.float64), axis=1)
+    # the bumps vanish at the border, so their curl averages to zero over the image; what
+    # is left is the rotation's, 2 sin(3 deg)
+    assert abs((duy_dx - dux_dy).mean() - 2 * np.sin(np.deg2rad(3.0))) < 0.005
 
 
 @pytest.mark.parametrize("entry", MANIFEST, ids=entry_id)

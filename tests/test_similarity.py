@@ -30,9 +30,10 @@ def _interior_mad(a, b):
     return np.abs(a.astype(np.float64) - b.astype(np.float64))[h:-h, h:-h].mean()
 
 
-def test_multimodal_samples_cover_every_pair_at_32_to_128_px(make_samples):
+def test_multimodal_samples_cover_every_pair_at_32_to_256_px(make_samples):
     keys = {(e["size"], e["pair"]) for e in MULTI}
-    assert keys == {(s, p) for s in (32, 64, 128) for p in make_samples.MULTIMODAL_PAIRS}
+    assert keys == ({(s, p) for s in (32, 64, 128, 256) for p in make_samples.MULTIMODAL_PAIRS}
+                    | {(s, "histology_stains") for s in (64, 128, 256)})
 
 
 @pytest.mark.parametrize("entry", [e for e in MULTI if e["size"] <= 64],
@@ -40,6 +41,8 @@ def test_multimodal_samples_cover_every_pair_at_32_to_128_px(make_samples):
 def test_multimodal_field_aligns_in_the_matching_contrast(make_samples, entry):
     """The field aligns the matching image with the reference seen in the matching's contrast,
     while the raw intensities of the pair differ (another modality)."""
+    if entry["pair"].startswith("histology"):
+        pytest.importorskip("skimage")  # its bundled image: a dev-only extra of make samples
     reference, matching, field, companion = make_samples.multimodal_pair(entry["pair"],
                                                                          entry["size"])
     np.testing.assert_array_equal(matching, cv2.imread(str(SAMPLES / entry["matching"]), 0))
