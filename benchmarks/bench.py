@@ -81,10 +81,36 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "default, fixed sigma": {"optimize.regularization.scale_with_blur": False},
     "default, single scale": {"multiscale.enabled": False},
     "default, full-size cycles": {"multiscale.downsample": False},
+    # the intensity term's similarity (issue 14); "default" is ssd
+    "default, similarity ncc": {"optimize.similarity": "ncc"},
+    "default, similarity mi": {"optimize.similarity": "mi"},
     "opencv-dis": {"method": "opencv-dis"},
     "opencv-farneback": {"method": "opencv-farneback"},
     "simpleitk-demons": {"method": "simpleitk-demons"},
+    # B-spline + Mattes MI: about 0.2 / 0.6 / 6 / 30 s a pair at 32 / 64 / 128 / 256 px
+    "simpleitk-bspline": {"method": "simpleitk-bspline"},
 }
+
+#: The mono-modal pairs of the table of record: those of every bench run before the
+#: real-image pairs came (issue 14), so that its figures compare across runs.
+RECORD_PAIRS = ("phantom_rot05", "phantom_rot10", "phantom_rot15", "translation", "elastic",
+                "template_shift", "photo_translation")
+
+#: The quality summaries of ``results.md``: key in the bench data, title, which rows.
+SUMMARIES: tuple[tuple[str, str, Callable[[dict], bool]], ...] = (
+    ("summary", "mono-modal pairs of the table of record (comparable across runs: "
+     f"{', '.join(RECORD_PAIRS)})", lambda e: e["modality"] == "mono"
+     and e["pair"] in RECORD_PAIRS),
+    ("summary_mono_synthetic", "mono-modal pairs, synthetic images (phantom, template)",
+     lambda e: e["modality"] == "mono" and e["source"] == "synthetic"),
+    ("summary_mono_real", "mono-modal pairs, real images (photograph, MRI slice, histology)",
+     lambda e: e["modality"] == "mono" and e["source"] == "real"),
+    ("summary_multi", "multi-modal pairs", lambda e: e["modality"] == "multi"),
+    ("summary_multi_synthetic", "multi-modal pairs, synthetic images (remapped phantom)",
+     lambda e: e["modality"] == "multi" and e["source"] == "synthetic"),
+    ("summary_multi_real", "multi-modal pairs, real images (colour channels, stains)",
+     lambda e: e["modality"] == "multi" and e["source"] == "real"),
+)
 
 #: Settings of the speed runs: one cycle at blur 2 and exactly ``stop.max_iterations``.
 SPEED_OVERRIDES: dict[str, Any] = {
@@ -139,7 +165,8 @@ def manifest(sizes: Iterable[int]) -> list[dict[str, Any]]:
     """Entries of ``samples/manifest.json`` of the given sizes (each has a field)."""
     wanted = set(sizes)
     entries = json.loads((SAMPLES / "manifest.json").read_text(encoding="utf-8"))
-    return [e for e in entries if e["size"] in wanted and e.get("field")]
+    return [{"modality": "mono", "source": "synthetic", **e} for e in entries
+            if e["size"] in wanted and e.get("field")]
 
 
 def load_sample(entry: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -714,8 +741,8 @@ def quality_section(data: dict[str, Any]) -> list[str]:
              f"`{data['csv_name']}`.", "", "Variants (overrides of `jacreg.register`):", ""]
     lines += table(["variant", "overrides"],
                    [[n, f"`{json.dumps(o)}`"] for n, o in VARIANTS.items()])
-    for title, summary in (("mono-modal pairs (the table of record)", data["summary"]),
-                           ("multi-modal pairs", data.get("summary_multi") or [])):
+    for key, title, _ in SUMMARIES:
+        summary = data.get(key) or []
         if summary and any(item["runs"] for item in summary):
             lines += ["", f"### Summary per variant, {title}", ""]
             lines += summary_table(summary, sizes)
@@ -914,11 +941,10 @@ def main(argv: list[str] | None = None) -> None:
     data["entries"] = manifest(settings.quality_sizes)
     log(f"quality: {len(data['entries'])} samples x {len(VARIANTS)} variants")
     data["rows"] = run_quality(data["entries"], settings.quality_cap, args.jobs)
-    multi = {(e["size"], e["pair"]) for e in data["entries"] if e.get("modality") == "multi"}
-    mono_rows = [r for r in data["rows"] if (r["size"], r["pair"]) not in multi]
-    data["summary"] = summarise(mono_rows, settings.quality_sizes)
-    data["summary_multi"] = summarise(
-        [r for r in data["rows"] if (r["size"], r["pair"]) in multi], settings.quality_sizes)
+    for key, _, wanted in SUMMARIES:
+        chosen = {(e["size"], e["pair"]) for e in data["entries"] if wanted(e)}
+        data[key] = summarise([r for r in data["rows"] if (r["size"], r["pair"]) in chosen],
+                              settings.quality_sizes)
     write_csv(csv_path, data["rows"])
     data["speed"], data["sources"] = run_speed(settings)
     data["compare_size"] = settings.compare_size
