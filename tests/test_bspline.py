@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jacreg
-from jacreg.errors import MissingExtraError
+from jacreg.errors import MissingExtraError, RunError
 from jacreg.methods.baselines import bspline_flow, warp
 
 pytest.importorskip("SimpleITK")
@@ -68,3 +68,27 @@ def test_bspline_without_simpleitk_names_the_extra(monkeypatch, inverted_pair):
     with pytest.raises(MissingExtraError, match=r"simpleitk-bspline needs SimpleITK: "
                                                 r"pip install 'jacreg\[baselines\]'"):
         jacreg.register(reference, matching, {"method": "simpleitk-bspline"})
+
+
+def test_bspline_failure_is_one_line_run_error(monkeypatch, inverted_pair):
+    import SimpleITK as sitk
+
+    def fails(self, fixed, moving):
+        raise RuntimeError("Exception thrown in SimpleITK ImageRegistrationMethod_Execute: "
+                           "/x/itkMetric.hxx:307:\nITK ERROR: MattesMetricv4(0x55cf): All "
+                           "samples map outside moving image buffer.")
+
+    monkeypatch.setattr(sitk.ImageRegistrationMethod, "Execute", fails)
+    reference, matching, _ = inverted_pair
+    with pytest.raises(RunError, match=r"^method simpleitk-bspline failed: All samples map "
+                                       r"outside moving image buffer\.$"):
+        bspline_flow(reference, matching)
+
+
+def test_bspline_displacement_stays_within_its_bound():
+    """Coefficients bounded by a quarter of the side bound every displacement (12 px here)."""
+    y, x = np.mgrid[0:48, 0:48].astype(float)
+    blob = lambda cx: np.exp(-((x - cx) ** 2 + (y - 24) ** 2) / (2 * 9.0**2))  # noqa: E731
+    field = bspline_flow(blob(16), blob(34)).field  # the content moved 18 px: beyond reach
+    assert np.abs(field).max() <= 0.25 * 48 + 1e-4
+    assert field[24, 16, 0] > 0.9 * 0.25 * 48  # it went as far as it may (18 px unbounded)

@@ -42,7 +42,9 @@ Methods and their fixed settings
     every pixel sampled (no random sampling: deterministic up to the rounding of
     multi-threaded sums), a 3-level pyramid
     of shrink factors 4, 2, 1 with Gaussian smoothing of 2, 1, 0 px (levels whose side would
-    fall below 8 px are left out), at most 100 LBFGSB iterations per level. Measured on the
+    fall below 8 px are left out), at most 100 LBFGSB iterations per level, every B-spline
+    coefficient bounded to a quarter of the image side (as ``optimize.max_displacement``;
+    unbounded, the 64 px ``photo_translation`` ran off the image). Measured on the
     128 px samples (phantom_rot10, elastic, template_shift and three multi-modal pairs):
     side / 32 cells gave a mean EPE ratio of 0.38 (mono-modal) and 0.44 (multi-modal) in
     40 s against 0.49 and 0.39 in 64 s for side / 16; sampling 25 % of the pixels was 3-4x
@@ -51,6 +53,7 @@ Methods and their fixed settings
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -79,7 +82,8 @@ DEMONS = {"factors": (8, 4, 2, 1), "iterations": 100, "sigma_px": 1.5, "min_side
 #: Settings of the B-spline / Mattes MI / LBFGSB registration (:func:`bspline_flow`).
 BSPLINE = {"cells_per_px": 1 / 32, "max_bins": 50, "factors": (4, 2, 1),
            "sigmas_px": (2.0, 1.0, 0.0), "min_side": 8, "iterations": 100,
-           "gradient_tolerance": 1e-5, "corrections": 5, "evaluations": 1000}
+           "gradient_tolerance": 1e-5, "corrections": 5, "evaluations": 1000,
+           "bound": 0.25}
 
 #: Fixed-point iterations of :func:`invert_field`.
 INVERSION_ITERATIONS = 20
@@ -195,6 +199,11 @@ def bspline_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
     -------
     Flow
         With ``iterations`` the number of LBFGSB iterations over all levels.
+
+    Raises
+    ------
+    RunError
+        If ITK's registration fails (e.g. the transform maps every sample outside).
     """
     sitk = _simpleitk("simpleitk-bspline")
     started = time.perf_counter()
@@ -211,10 +220,14 @@ def bspline_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
                                                                         side // 2))
     method.SetMetricSamplingStrategy(method.NONE)
     method.SetInterpolator(sitk.sitkLinear)
+    # a cubic B-spline's displacement is a convex combination of its coefficients, so
+    # bounding them bounds how far any point travels
+    bound = p["bound"] * side
     method.SetOptimizerAsLBFGSB(gradientConvergenceTolerance=p["gradient_tolerance"],
                                 numberOfIterations=p["iterations"],
                                 maximumNumberOfCorrections=p["corrections"],
-                                maximumNumberOfFunctionEvaluations=p["evaluations"])
+                                maximumNumberOfFunctionEvaluations=p["evaluations"],
+                                lowerBound=-bound, upperBound=bound)
     method.SetShrinkFactorsPerLevel([f for f, _ in levels])
     method.SetSmoothingSigmasPerLevel([s for _, s in levels])
     method.SmoothingSigmasAreSpecifiedInPhysicalUnitsOn()
@@ -223,7 +236,11 @@ def bspline_flow(reference: np.ndarray, matching: np.ndarray) -> Flow:
     iterations = [0]
     method.AddCommand(sitk.sitkIterationEvent,
                       lambda: iterations.__setitem__(0, iterations[0] + 1))
-    result = method.Execute(fixed, moving)
+    try:
+        result = method.Execute(fixed, moving)
+    except RuntimeError as error:  # ITK's exceptions: say which method, keep the reason short
+        reason = re.sub(r"^.*?\(0x[0-9a-f]+\):\s*", "", str(error).strip().splitlines()[-1])
+        raise RunError(f"method simpleitk-bspline failed: {reason}") from None
     field = sitk.TransformToDisplacementField(result, sitk.sitkVectorFloat64, fixed.GetSize(),
                                               fixed.GetOrigin(), fixed.GetSpacing(),
                                               fixed.GetDirection())
