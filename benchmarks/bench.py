@@ -87,7 +87,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "opencv-dis": {"method": "opencv-dis"},
     "opencv-farneback": {"method": "opencv-farneback"},
     "simpleitk-demons": {"method": "simpleitk-demons"},
-    # B-spline + Mattes MI: about 0.2 / 0.6 / 6 / 30 s a pair at 32 / 64 / 128 / 256 px
+    # B-spline + Mattes MI: about 0.1 / 0.5 / 5 s a pair at 32 / 64 / 128 px, 25-40 s at 256
     "simpleitk-bspline": {"method": "simpleitk-bspline"},
 }
 

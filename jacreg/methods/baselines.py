@@ -48,7 +48,9 @@ Methods and their fixed settings
     128 px samples (phantom_rot10, elastic, template_shift and three multi-modal pairs):
     side / 32 cells gave a mean EPE ratio of 0.38 (mono-modal) and 0.44 (multi-modal) in
     40 s against 0.49 and 0.39 in 64 s for side / 16; sampling 25 % of the pixels was 3-4x
-    faster but worse (0.58, 0.54); 300 iterations or a tolerance of 1e-8 changed nothing.
+    faster but worse (0.58, 0.54); 300 iterations or a tolerance of 1e-8 changed nothing
+    (all without the bound, which moved the mean EPE ratio of ten 64 and 128 px samples by
+    less than 0.02: 0.418 -> 0.437 at 64 px, 0.353 -> 0.358 at 128 px).
 """
 
 from __future__ import annotations
