@@ -18,7 +18,7 @@ _inline = njit(cache=True, fastmath=False, error_model="numpy", inline="always")
 # arithmetic in float32 only when no float64 literal takes part
 _F0, _F1, _F2, _F4 = np.float32(0.0), np.float32(1.0), np.float32(2.0), np.float32(4.0)
 _DET_NOISE = np.float32(4.0 * np.finfo(np.float32).eps)
-_NGF_DELTA2 = np.float32(2.0) * np.float32(0.2)
+_NGF_DELTA = np.float32(0.2)  # objectives.NGF_DELTA
 _TINY = np.float32(1e-12)
 
 
@@ -70,14 +70,17 @@ def _node(values, derivs, m_x, m_y, m_value, m_norm, h, w, k, x, y, code, weight
     det = g_x * my - g_y * mx
     if abs(det) <= np.sqrt(dot * dot + det * det) * _DET_NOISE:
         det = _F0  # rounding noise of parallel gradients (objectives._rounded_to_zero)
-    if code == NGF:
-        u_x, u_y, w_x, w_y = g_x - mx, g_y - my, g_x + mx, g_y + my
-        uu, ww = u_x * u_x + u_y * u_y, w_x * w_x + w_y * w_y
-        inverse = _F2 / (uu + ww + _NGF_DELTA2)
-        cost = uu * ww * inverse * inverse
-        square, pull = _F2 * inverse * inverse, _F4 * cost * inverse
-        factor_a = square * (ww * u_x + uu * w_x) - pull * g_x
-        factor_b = square * (ww * u_y + uu * w_y) - pull * g_y
+    if code == NGF:  # the algebra of objectives.ngf_factors, in its order of operations
+        total = (g_x * g_x + g_y * g_y) + (mx * mx + my * my)  # S
+        inverse = _F1 / (total + _NGF_DELTA)
+        ratio = total * inverse
+        twice = dot * inverse
+        twice = twice + twice
+        cost = (ratio - twice) * (ratio + twice)
+        four = inverse * _F4
+        alpha, beta = (ratio - cost) * four, twice * four
+        factor_a = alpha * g_x - beta * mx
+        factor_b = alpha * g_y - beta * my
     else:
         cost = abs(det)
         factor_a, factor_b = my, -mx

@@ -75,6 +75,13 @@ class NodeFeatures:
         m_conj.real, m_conj.imag = self.m_x, -self.m_y
         return m_conj
 
+    @cached_property
+    def m_square(self) -> np.ndarray:
+        """``|m|^2`` (float32, summed as :func:`ngf_factors` sums ``|G|^2``): fixed per cycle."""
+        m_square = self.m_x * self.m_x
+        m_square += self.m_y * self.m_y
+        return m_square
+
 
 @dataclass
 class Evaluation:
@@ -264,34 +271,57 @@ def _rounded_to_zero(det: np.ndarray, product: np.ndarray) -> np.ndarray:
 NGF_DELTA = np.float32(0.2)
 
 
-def ngf_factors(gradient: np.ndarray, m_x: np.ndarray, m_y: np.ndarray
+def ngf_factors(gradient: np.ndarray, m_x: np.ndarray, m_y: np.ndarray,
+                m_square: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """NGF cost ``c`` and the factors ``a, b`` of its gradient ``a grad G_x + b grad G_y``.
 
-    With ``u = G - m`` and ``w = G + m`` (edge-normalised gradients ``G`` of the
-    reference at ``p`` (complex) and ``m`` of the node)
+    With ``G`` the edge-normalised gradient of the reference at ``p`` (complex)
+    and ``m`` the node's, ``S = |G|^2 + |m|^2``, ``d = G . m`` and the edge
+    constant ``delta``
 
-        c = |u|^2 |w|^2 / (|G|^2 + |m|^2 + delta)^2
+        c = (S^2 - 4 d^2) / (S + delta)^2 = |G - m|^2 |G + m|^2 / (S + delta)^2
 
     which is ``1 - cos^2`` of the angle for strong gradients of equal length,
     0 for ``G = ±m`` (so sign-invariant), and high (``|m|^4 / (|m|^2 + delta)^2``)
     for an edge of either image on a plateau of the other. Unlike ``1 - (G . m)^2``
-    its minimum over ``p`` is at ``G = ±m`` exactly: the gradient carries a factor
-    ``|u|`` or ``|w|``, so a node whose reference gradient equals its own (identical
-    images) does not move, where ``1 - (G . m)^2`` pulls it toward stronger edges.
+    its minimum over ``p`` is at ``G = ±m`` exactly, so a node whose reference
+    gradient equals its own (identical images) does not move, where
+    ``1 - (G . m)^2`` pulls it toward stronger edges. Its gradient in ``G`` is
+
+        grad_G c = alpha G - beta m,  alpha = 4 (S / (S + delta) - c) / (S + delta),
+                                      beta = 8 d / (S + delta)^2
+
+    (about 20 passes over the nodes where the ``|G - m|, |G + m|`` form took 32).
+    ``m_square`` is ``|m|^2`` if the caller has it (it is fixed per cycle).
     """
-    u_x, u_y = gradient.real - m_x, gradient.imag - m_y
-    w_x, w_y = gradient.real + m_x, gradient.imag + m_y
-    uu = u_x * u_x + u_y * u_y
-    ww = w_x * w_x + w_y * w_y
-    inverse = np.float32(2.0) / (uu + ww + np.float32(2.0) * NGF_DELTA)  # 1 / n
-    cost = uu * ww * inverse * inverse
-    # grad c = (|w|^2 grad |u|^2 + |u|^2 grad |w|^2) / n^2 - 2 c grad n / n,
-    # grad |u|^2 = 2 (u_x grad G_x + u_y grad G_y), grad n = 2 (G_x grad G_x + G_y grad G_y)
-    square = np.float32(2.0) * inverse * inverse
-    pull = np.float32(4.0) * cost * inverse
-    factor_a = square * (ww * u_x + uu * w_x) - pull * gradient.real
-    factor_b = square * (ww * u_y + uu * w_y) - pull * gradient.imag
+    g_x, g_y = gradient.real, gradient.imag
+    # d and S summed in the same order as |m|^2, so that for G = ±m exactly (identical
+    # images at the identity) S = ±2 d bitwise and the cost and its gradient are exactly 0
+    # (numpy's complex product G conj(m) rounds its real part differently: not reused here)
+    dot = g_x * m_x
+    dot += g_y * m_y
+    if m_square is None:
+        m_square = m_x * m_x
+        m_square += m_y * m_y
+    total = g_x * g_x
+    total += g_y * g_y
+    total += m_square
+    inverse = np.add(total, NGF_DELTA)
+    np.divide(np.float32(1.0), inverse, out=inverse)  # t = 1 / (S + delta)
+    ratio = np.multiply(total, inverse, out=total)  # S t
+    twice = np.multiply(dot, inverse, out=dot)
+    twice += twice  # 2 d t
+    cost = ratio - twice  # c = (S t - 2 d t)(S t + 2 d t), exactly 0 at G = ±m
+    cost *= ratio + twice
+    inverse *= np.float32(4.0)  # 4 t
+    alpha = np.subtract(ratio, cost, out=ratio)
+    alpha *= inverse
+    beta = np.multiply(twice, inverse, out=twice)  # 8 d t^2
+    factor_a = alpha * g_x
+    factor_a -= beta * m_x
+    factor_b = np.multiply(alpha, g_y, out=alpha)
+    factor_b -= beta * m_y
     return cost, factor_a, factor_b
 
 
@@ -317,15 +347,17 @@ def evaluate_rows(
     derivs = sample(fields.derivatives, positions, config.outside).view(np.complex64)
     gradient = values.view(np.complex64)[..., 0]  # G = G_x + i G_y
     m_x, m_y = nodes.m_x[rows], nodes.m_y[rows]
-    # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det
-    product = gradient * nodes.m_conj[rows]
     objective = objective_of(config)
     det = None
-    if objective.signed or not direction_only:
+    if objective.signed or not direction_only:  # (3 of RK4's 4 NGF evaluations skip this)
+        # G conj(m) = (G . m) + i (G_y m_x - G_x m_y) = dot - i det
+        product = gradient * nodes.m_conj[rows]
         det = _rounded_to_zero(np.negative(product.imag), product)
     # the cost gradient is a grad G_x + b grad G_y (+ the intensity term): per-node real
     # factors a, b, so that each complex vector is touched once
-    cost, factor_a, factor_b = objective.cost_factors(gradient, m_x, m_y, det, direction_only)
+    known = {"m_square": nodes.m_square[rows]} if objective.takes_m_square else {}
+    cost, factor_a, factor_b = objective.cost_factors(gradient, m_x, m_y, det, direction_only,
+                                                      **known)
     grad = derivs[..., 0] * factor_a
     grad += derivs[..., 1] * factor_b
     free = None
@@ -380,6 +412,8 @@ class Objective:
     signed : bool
         The cost is ``|d|`` of the signed determinant ``d`` (which the cost's
         gradient needs even when only the direction is asked for).
+    takes_m_square : bool
+        :meth:`cost_factors` takes the keyword ``m_square`` (the nodes' ``|m|^2``).
     unit_power : int
         The cost is in (intensity per pixel) ** ``unit_power``: 2 for the raw
         determinant, 0 for the edge-normalised objectives (no unit). A level
@@ -389,6 +423,7 @@ class Objective:
 
     signed = False
     unit_power = 0
+    takes_m_square = False
 
     def gradient(self, raw_x: np.ndarray, raw_y: np.ndarray, config: StepSettings
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -401,13 +436,16 @@ class Objective:
         return np.sqrt(raw_x * raw_x + raw_y * raw_y + config.edge_eps ** 2)
 
     def cost_factors(self, gradient: np.ndarray, m_x: np.ndarray, m_y: np.ndarray,
-                     det: np.ndarray | None, direction_only: bool
+                     det: np.ndarray | None, direction_only: bool,
+                     m_square: np.ndarray | None = None
                      ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
         """Per-node cost (None when ``direction_only``) and the factors ``a, b`` of its gradient.
 
         ``gradient`` is ``G`` at the nodes' positions (complex), ``m_x, m_y`` the
         nodes' own gradients, ``det`` the signed determinant (None only when
-        ``direction_only`` and the objective is not :attr:`signed`).
+        ``direction_only`` and the objective is not :attr:`signed`). An objective
+        with :attr:`takes_m_square` also gets ``m_square=|m|^2`` (fixed per cycle,
+        :attr:`NodeFeatures.m_square`); others are called without it.
         """
         raise NotImplementedError
 
@@ -477,8 +515,10 @@ class Determinant(NormalizedDeterminant):
 class NormalizedGradientField(Objective):
     """The NGF cost ``1 - cos^2`` with a sign-invariant minimum (see :func:`ngf_factors`)."""
 
-    def cost_factors(self, gradient, m_x, m_y, det, direction_only):
-        cost, factor_a, factor_b = ngf_factors(gradient, m_x, m_y)
+    takes_m_square = True
+
+    def cost_factors(self, gradient, m_x, m_y, det, direction_only, m_square=None):
+        cost, factor_a, factor_b = ngf_factors(gradient, m_x, m_y, m_square)
         return (None if direction_only else cost), factor_a, factor_b
 
 
