@@ -157,6 +157,11 @@ class OptimizeConfig(_Section):
         0.25, ge=0, le=10,
         description="Nodes travel at most this fraction of the image side (0 = no bound).",
     )
+    integrator: Literal["rk4", "heun", "euler"] = Field(
+        "rk4",
+        description="Scheme of a node's own step along the unit descent direction: classical "
+        "Runge-Kutta 4 (4 evaluations per iteration), Heun (2) or Euler (1).",
+    )
 
 
 class StopConfig(_Section):
@@ -239,6 +244,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "keep_inside": False,
             "outside": "zero",
             "max_displacement": 0.0,
+            "integrator": "rk4",
             "regularization": {
                 "kind": "neighbour-average",
                 "weight": 1.0,

@@ -8,7 +8,14 @@ integrators' positions on fields whose exact solution is known.
 import numpy as np
 import pytest
 
-from jacreg.core.objectives import NGF_DELTA, ngf_factors
+from jacreg.config import core_settings, resolve
+from jacreg.core import optimizer
+from jacreg.core.mesh import identity_positions
+from jacreg.core.objectives import NGF_DELTA, Evaluation, ngf_factors
+from jacreg.core.optimizer import gradient_step
+from jacreg.core.sampling import as_complex
+from jacreg.core.settings import StepSettings
+from jacreg.errors import ConfigError
 
 
 def _pairs(seed=0, shape=(8, 16)):
@@ -61,3 +68,81 @@ def test_ngf_is_exactly_zero_at_parallel_gradients_in_float32(sign):
     cost, factor_a, factor_b = ngf_factors(gradient, m_x, m_y)
     # not merely small: a unit direction would turn rounding noise into a full step
     assert not cost.any() and not factor_a.any() and not factor_b.any()
+
+
+# ---------------------------------------------------------------------------
+# optimize.integrator on a direction field with a known solution
+
+CENTRE = np.array([15.5, 15.5])
+
+
+def _circulation(positions):
+    """The unit field tangent to circles about CENTRE: its flow turns p by h / r radians."""
+    offset = positions - CENTRE
+    tangent = np.stack([-offset[..., 1], offset[..., 0]], axis=-1)
+    return tangent / np.linalg.norm(tangent, axis=-1, keepdims=True)
+
+
+def _direction_only(fields, nodes, rows, positions, config, *, direction_only=False):
+    direction = _circulation(positions.astype(np.float64)).astype(np.float32)
+    return Evaluation(det=None, cost=None, direction=as_complex(np.ascontiguousarray(direction)),
+                      free=None)
+
+
+def _expected_step(positions, h, integrator):
+    """The textbook one-step formulas in float64."""
+    def f(p):
+        return _circulation(p)
+
+    k1 = f(positions)
+    if integrator == "euler":
+        return h * k1
+    if integrator == "heun":
+        return h / 2 * (k1 + f(positions + h * k1))
+    k2 = f(positions + h / 2 * k1)
+    k3 = f(positions + h / 2 * k2)
+    k4 = f(positions + h * k3)
+    return h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _integrated(monkeypatch, integrator, h=0.5):
+    monkeypatch.setenv("JACREG_KERNELS", "0")
+    monkeypatch.setattr(optimizer, "evaluate_rows", _direction_only)
+    positions = identity_positions((32, 32)) + np.float32(0.25)  # never on the centre
+    current = Evaluation(det=None, cost=np.ones((32, 32), np.float32),  # damping weight 1
+                         direction=_circulation(positions.astype(np.float64)).astype(np.float32),
+                         free=None)
+    config = StepSettings(step=h, integrator=integrator)
+    step = gradient_step(None, None, positions, current, config)
+    return positions.astype(np.float64), step
+
+
+@pytest.mark.parametrize("integrator", ["euler", "heun", "rk4"])
+def test_each_integrator_takes_its_textbook_step(monkeypatch, integrator):
+    positions, step = _integrated(monkeypatch, integrator)
+    np.testing.assert_allclose(step, _expected_step(positions, 0.5, integrator), atol=2e-6)
+
+
+def test_higher_order_integrators_follow_the_exact_flow_closer(monkeypatch):
+    errors = {}
+    for integrator in ("euler", "heun", "rk4"):
+        positions, step = _integrated(monkeypatch, integrator)
+        offset = positions - CENTRE
+        radius = np.linalg.norm(offset, axis=-1)
+        angle = 0.5 / radius  # arc length h along the circle
+        cos, sin = np.cos(angle), np.sin(angle)
+        exact = np.stack([cos * offset[..., 0] - sin * offset[..., 1],
+                          sin * offset[..., 0] + cos * offset[..., 1]], axis=-1) - offset
+        far = radius > 4  # float32 rounding dominates RK4's error near the centre
+        errors[integrator] = np.abs(step - exact)[far].max()
+    # local errors O(h^2), O(h^3), O(h^5): each order at least 5x closer here
+    assert errors["heun"] < errors["euler"] / 5
+    assert errors["rk4"] < errors["heun"] / 5
+
+
+def test_the_integrator_is_a_config_key_and_the_thesis_keeps_rk4():
+    assert resolve({}, {}).optimize.integrator == "rk4"
+    assert resolve({"preset": "thesis"}, {}).optimize.integrator == "rk4"
+    assert core_settings(resolve({}, {"optimize.integrator": "heun"})).step.integrator == "heun"
+    with pytest.raises(ConfigError, match="integrator"):
+        resolve({}, {"optimize.integrator": "midpoint"})

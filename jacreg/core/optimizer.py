@@ -60,17 +60,25 @@ def gradient_step(
 ) -> np.ndarray:
     """Each node's own step ``g = w_d * h * RK4(p)`` of the unit descent field.
 
-    One classical Runge–Kutta-4 step of the normalised direction field, so that
-    ``h`` is a length in pixels; ``current`` is the evaluation at ``positions``
-    (the RK4 stage ``k1``), passed in because the caller has it already.
-    ``lengths`` (H, W) gives each node its own ``h`` (adaptive steps); default
-    ``config.step`` for all.
+    One step of the normalised direction field, so that ``h`` is a length in
+    pixels, by ``config.integrator`` (:data:`INTEGRATORS`): classical
+    Runge–Kutta-4 (the default; METHOD section 3), Heun's method (two
+    evaluations) or Euler's (one: the current direction). ``current`` is the
+    evaluation at ``positions`` (the first stage ``k1``), passed in because the
+    caller has it already. ``lengths`` (H, W) gives each node its own ``h``
+    (adaptive steps); default ``config.step`` for all.
     """
     shape = positions.shape[:2]
     positions = np.ascontiguousarray(positions, dtype=np.float32)
     weight = damping_weight(current.cost, config.damping)
     if current.free is not None:
         weight[current.free] = 0.0
+    integrator = getattr(config, "integrator", "rk4")
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; one of {', '.join(INTEGRATORS)}")
+    if integrator != "rk4":
+        return _low_order_step(fields, nodes, positions, current, config, lengths, weight,
+                               integrator)
     weight *= np.float32(1.0 / 6.0)
     step = np.empty((*shape, 2), dtype=np.float32)
     code, intensity, plateau = kernel_settings(config)
@@ -97,6 +105,34 @@ def gradient_step(
         rk4 += _stage_direction(*stage, k3, h)
         rk4 *= weight[rows] * h
         step[rows] = as_vectors(rk4)
+    return step
+
+
+#: ``optimize.integrator``: the step's scheme, and the direction evaluations it takes per
+#: iteration besides the current one (which the cycle has already).
+INTEGRATORS = {"rk4": 3, "heun": 1, "euler": 0}
+
+
+def _low_order_step(fields, nodes, positions, current, config, lengths, weight, integrator):
+    """:func:`gradient_step` by Euler (``w_d h k1``) or Heun (``w_d h (k1 + k2) / 2``).
+
+    Heun's ``k2`` is the unit direction at ``p + h k1``; ``weight`` is ``w_d``
+    (0 on free nodes). The numpy path only (the kernels fuse RK4's stages).
+    """
+    shape = positions.shape[:2]
+    step = np.empty((*shape, 2), dtype=np.float32)
+    for rows in row_bands(shape):
+        h = np.float32(config.step) if lengths is None else lengths[rows]
+        k1 = as_complex(np.ascontiguousarray(current.direction[rows], dtype=np.float32))
+        if integrator == "heun":
+            start = as_complex(positions[rows])
+            combined = _stage_direction(fields, nodes, rows, start, config, k1, h)
+            combined += k1
+            combined *= np.float32(0.5)
+        else:
+            combined = k1.copy()
+        combined *= weight[rows] * h
+        step[rows] = as_vectors(combined)
     return step
 
 

@@ -79,6 +79,7 @@ class StepSettings:
     ncc_radius: int = 2
     mi_bins: int = 16
     max_displacement: float = 0.25
+    integrator: str = "rk4"
 
     @classmethod
     def coerce(cls, source: Any) -> StepSettings:
