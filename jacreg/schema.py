@@ -169,6 +169,11 @@ class StopConfig(_Section):
     max_iterations: int = Field(500, ge=1, le=1_000_000, description="Iterations per cycle.")
     tol: float = Field(1e-3, ge=0, le=1e3,
                        description="Stop a cycle when mean |v| (px) falls below.")
+    stall: int = Field(
+        5, ge=0, le=1_000_000,
+        description="Stop a full-size cycle after this many iterations without a new lowest "
+        "cost (0 = off).",
+    )
 
 
 class OutputConfig(_Section):
@@ -230,7 +235,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "blur": {"count": 32},
         },
         "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False},
-        "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3},
+        "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0},
         "optimize": {
             "objective": "determinant",
             "step": 0.5,

@@ -12,9 +12,10 @@ from jacreg.config import core_settings, resolve
 from jacreg.core import optimizer
 from jacreg.core.mesh import identity_positions
 from jacreg.core.objectives import NGF_DELTA, Evaluation, ngf_factors
-from jacreg.core.optimizer import gradient_step
+from jacreg.core.optimizer import SadOscillation, gradient_step
+from jacreg.core.pyramid import level_stop
 from jacreg.core.sampling import as_complex
-from jacreg.core.settings import StepSettings
+from jacreg.core.settings import StepSettings, StopSettings
 from jacreg.errors import ConfigError
 
 
@@ -146,3 +147,36 @@ def test_the_integrator_is_a_config_key_and_the_thesis_keeps_rk4():
     assert core_settings(resolve({}, {"optimize.integrator": "heun"})).step.integrator == "heun"
     with pytest.raises(ConfigError, match="integrator"):
         resolve({}, {"optimize.integrator": "midpoint"})
+
+
+# ---------------------------------------------------------------------------
+# stop.stall: a cycle that no longer lowers its cost ends
+
+
+def _stop_iteration(costs, **stop):
+    rule = SadOscillation(StopSettings(**{"patience": 10, "tol": 0.0, **stop}), costs[0])
+    for iteration, cost in enumerate(costs[1:], start=1):
+        verdict = rule.update(iteration, cost, mean_step=0.1)
+        if verdict is not None:
+            return iteration, verdict
+    return None
+
+
+def test_a_cycle_stalls_after_so_many_iterations_without_a_new_lowest_cost():
+    # lowest at iteration 3, then an oscillation above it (rises every other iteration)
+    costs = [10.0, 8.0, 7.0, 6.0, 6.5, 6.2, 6.6, 6.1, 6.7, 6.3, 6.8, 6.4, 6.9, 6.5, 7.0]
+    assert _stop_iteration(costs, stall=4) == (7, "stalled")
+    assert _stop_iteration(costs, stall=0) is None  # off: only the rises count (6 < 10)
+    assert StopSettings().stall == 5  # on by default (full-size cycles: level_stop)
+    # a new lowest cost restarts the count
+    assert _stop_iteration([10.0, 9.0, 9.5, 9.6, 8.0, 8.5, 8.6, 8.7], stall=3) == (7, "stalled")
+
+
+def test_the_stall_rule_is_off_in_the_thesis_preset():
+    assert resolve({"preset": "thesis"}, {}).stop.stall == 0
+
+
+def test_the_stall_rule_counts_in_full_size_cycles_only():
+    stop = StopSettings(stall=5, tol=1e-3)
+    assert level_stop(stop, 1).stall == 5
+    assert level_stop(stop, 2).stall == 0 and level_stop(stop, 2).tol == pytest.approx(5e-4)

@@ -202,21 +202,32 @@ class SadOscillation:
     """The thesis's "confidential check" (METHOD section 5).
 
     Counts iterations whose total cost rises above the previous iteration's and
-    reports a stop once the count exceeds ``patience``.
+    reports a stop once the count exceeds ``patience``. With ``stall`` (> 0) a
+    cycle also stops after that many iterations without a new lowest cost: the
+    cycle no longer gains anything (the full-size cycles of a default run reach
+    their lowest cost within a few iterations, then oscillate until the rises
+    add up to ``patience``).
     """
 
     def __init__(self, stop: StopSettings, initial_cost: float) -> None:
         self.stop = stop
         self.previous = initial_cost
         self.rises = 0
+        self.best = initial_cost
+        self.best_iteration = 0
 
     def update(self, iteration: int, cost: float, mean_step: float) -> str | None:
         """Feed one iteration; return the stop reason, or None to go on."""
         if cost > self.previous:
             self.rises += 1
         self.previous = cost
+        if cost < self.best:
+            self.best, self.best_iteration = cost, iteration
         if self.rises > self.stop.patience:
             return "sad-oscillation"
+        stall = getattr(self.stop, "stall", 0)
+        if stall and iteration - self.best_iteration >= stall:
+            return "stalled"
         if mean_step < self.stop.tol:
             return "converged"
         if iteration >= self.stop.max_iterations:

@@ -83,8 +83,14 @@ def information_scale(config: StepSettings, factor: int) -> float:
 
 
 def level_stop(stop: StopSettings, factor: int) -> StopSettings:
-    """The stopping rule at a level: ``tol`` is a mean step in image pixels."""
-    return stop if factor == 1 else replace(StopSettings.coerce(stop), tol=stop.tol / factor)
+    """The stopping rule at a level: ``tol`` is a mean step in image pixels.
+
+    ``stall`` counts in full-size cycles only: a downsampled cycle's cost keeps
+    falling slowly through its oscillation, and its iterations are cheap.
+    """
+    if factor == 1:
+        return stop
+    return replace(StopSettings.coerce(stop), tol=stop.tol / factor, stall=0)
 
 
 def blur_settings(config: StepSettings, blur: int) -> StepSettings:
