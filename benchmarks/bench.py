@@ -12,6 +12,10 @@ per-run figures go to ``quality.csv`` and a summary per variant to ``results.md`
 Speed: per-iteration time and node-updates per second of each mode at a fixed iteration
 count, a full default run beside the SimpleITK demons, and the peak memory per node of a
 default run, checked against :data:`TARGETS`.
+Scaling: generated ground-truth pairs at 256-2048 px (:func:`scaling_pair`), jacreg's default
+run, the demons and DIS on each (time, EPE ratio, jacreg's peak memory per node), the whole
+``jacreg run`` command beside the same command with the demons, and start-up times (import;
+kernels cold and warm). ``--scaling-only`` runs that part alone (about 10 minutes).
 
 To add a row to the quality table, add an entry to :data:`VARIANTS`; nothing else
 needs to change.
@@ -122,13 +126,15 @@ class Settings:
     compare_size: int
     memory_size: int
     memory_cap: int
+    scaling_sizes: tuple[int, ...] = (256, 512, 1024, 2048)
 
 
 FULL = Settings(quality_sizes=(32, 64, 128), quality_cap=None,
                 speed_sizes=(64, 128, 256, 512, 1024), speed_iterations=20,
                 compare_size=256, memory_size=1024, memory_cap=3)
 QUICK = Settings(quality_sizes=(32,), quality_cap=30, speed_sizes=(64, 128),
-                 speed_iterations=5, compare_size=64, memory_size=128, memory_cap=2)
+                 speed_iterations=5, compare_size=64, memory_size=128, memory_cap=2,
+                 scaling_sizes=(64, 128))
 
 
 # ---------------------------------------------------------------------------
@@ -196,6 +202,10 @@ def with_cap(overrides: dict[str, Any], cap: int | None) -> dict[str, Any]:
 def _single_thread() -> None:
     """Pool initializer: one thread per worker, so two workers share two cores fairly."""
     cv2.setNumThreads(1)
+    if importlib.util.find_spec("numba") is not None:  # the kernels' threads (JACREG_KERNELS=1)
+        import numba
+
+        numba.set_num_threads(1)
     try:
         import SimpleITK as sitk
 
@@ -515,6 +525,223 @@ def run_memory(settings: Settings) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------
+# scaling: generated ground-truth pairs from 256 to 2048 px
+
+#: Rotation (degrees, clockwise as displayed) on top of the elastic field of the scaling pairs.
+SCALING_ANGLE = 3.0
+#: Methods of the scaling table: name -> ``jacreg.register`` overrides.
+SCALING_METHODS = {"jacreg default": {}, "simpleitk-demons": {"method": "simpleitk-demons"},
+                   "opencv-dis": {"method": "opencv-dis"}}
+#: Iterations per cycle of the memory runs (the peak does not grow with the count).
+SCALING_MEMORY_CAP = 2
+
+
+def _photo(size: int) -> np.ndarray:
+    """matplotlib's sample photograph (Grace Hopper), gray, centre square, resized to ``size``."""
+    import matplotlib.cbook
+
+    with matplotlib.cbook.get_sample_data("grace_hopper.jpg") as handle:
+        data = np.frombuffer(handle.read(), np.uint8)
+    gray = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE).astype(np.float32)
+    side = min(gray.shape)
+    top, left = (gray.shape[0] - side) // 2, (gray.shape[1] - side) // 2
+    square = gray[top:top + side, left:left + side]
+    return cv2.resize(square, (size, size), interpolation=cv2.INTER_CUBIC)
+
+
+def scaling_pair(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A ground-truth pair at any size: the photograph under an elastic field and a rotation.
+
+    ``T = rotation(SCALING_ANGLE) o elastic`` of ``samples/make_samples.py`` (the
+    elastic field's maximum is a fixed fraction of the side, so the motion grows
+    with the image); ``reference(x) = matching(T(x))``, so the matching image is
+    the reference resampled at ``T^-1`` and the truth is ``T(x) - x``. Generated,
+    never stored: ``(reference, matching, field)`` as uint8, uint8, float32.
+    """
+    forward, backward = _scaling_fields(size)
+    y, x = np.mgrid[0:size, 0:size].astype(np.float32)
+    reference = _photo(size)
+    matching = cv2.remap(reference, x + backward[..., 0], y + backward[..., 1],
+                         cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    field = forward
+    as_8bit = lambda im: np.clip(np.rint(im), 0, 255).astype(np.uint8)  # noqa: E731
+    return as_8bit(reference), as_8bit(matching), field
+
+
+#: Side of the grid on which the scaling pairs' fields are computed, then resized (they are
+#: smooth: bicubic resizing is exact to far below a pixel, and 2048 px costs no more than 256).
+SCALING_FIELD_GRID = 256
+
+
+def _scaling_fields(size: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(T(x) - x, T^-1(x) - x)`` of the scaling pairs, ``(size, size, 2)`` float32 each."""
+    samples = _make_samples_module()
+    grid = min(size, SCALING_FIELD_GRID)
+    elastic_forward, elastic_inverse = samples.elastic(grid)
+    rotate_forward, rotate_inverse = samples.rotation(SCALING_ANGLE, grid)
+    y, x = np.mgrid[0:grid, 0:grid].astype(np.float64)
+    fields = []
+    for mapped in (rotate_forward(*elastic_forward(x, y)),
+                   elastic_inverse(*rotate_inverse(x, y))):
+        field = np.stack([mapped[0] - x, mapped[1] - y], axis=-1).astype(np.float32)
+        if grid != size:  # a displacement in px grows with the side
+            field = cv2.resize(field, (size, size), interpolation=cv2.INTER_CUBIC) * (size / grid)
+        fields.append(field)
+    return fields[0], fields[1]
+
+
+def _peak_bytes_per_node(ref: np.ndarray, mat: np.ndarray) -> float:
+    """tracemalloc's peak of a default run capped at :data:`SCALING_MEMORY_CAP` per cycle, per node.
+
+    tracemalloc counts every numpy buffer and Python object allocated during the
+    call (OpenCV's internal scratch buffers excepted), not the process's RSS.
+    """
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        jacreg.register(ref, mat, {"stop.max_iterations": SCALING_MEMORY_CAP})
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    return peak / ref.size
+
+
+def run_scaling(sizes: tuple[int, ...]) -> list[dict[str, Any]]:
+    """Time and EPE ratio of each of :data:`SCALING_METHODS` per size; jacreg's peak memory.
+
+    Methods run one after the other on the same pair in this process (all cores
+    available to each), so their times compare on the same machine load.
+    """
+    rows = []
+    for size in sizes:
+        ref, mat, truth = scaling_pair(size)
+        row: dict[str, Any] = {"size": size}
+        for name, overrides in SCALING_METHODS.items():
+            started = time.perf_counter()
+            try:
+                metrics = jacreg.register(ref, mat, overrides, ground_truth=truth).metrics
+            except Exception as exc:  # noqa: BLE001 - e.g. SimpleITK missing
+                row[name] = {"error": f"{type(exc).__name__}: {exc}"}
+                continue
+            row[name] = {"wall_time_s": time.perf_counter() - started,
+                         "epe_ratio": metrics.get("epe_ratio"),
+                         "iterations": metrics.get("iterations")}
+            log(f"scaling {size} px {name}: {row[name]['wall_time_s']:.2f} s, "
+                f"EPE ratio {_fmt(row[name]['epe_ratio'])}")
+        row["bytes_per_node"] = _peak_bytes_per_node(ref, mat)
+        rows.append(row)
+    return rows
+
+
+def _command_seconds(arguments: list[str], env: dict[str, str] | None = None) -> float:
+    """Wall time of one command in a fresh process (it must succeed)."""
+    started = time.perf_counter()
+    subprocess.run(arguments, check=True, capture_output=True, cwd=ROOT,
+                   env={**os.environ, **(env or {})})
+    return time.perf_counter() - started
+
+
+def whole_command(size: int) -> dict[str, Any]:
+    """``jacreg run`` at ``size`` px (defaults, all pictures and the report) vs the demons.
+
+    The same command with ``--set method=simpleitk-demons``: the fair comparison of
+    what a user waits for, start-up, reading, writing and pictures included.
+    """
+    jacreg_bin = str(Path(sys.executable).with_name("jacreg"))
+    ref, mat, truth = scaling_pair(size)
+    times = {}
+    with tempfile.TemporaryDirectory(prefix="jacreg-bench-") as tmp:
+        folder = Path(tmp)
+        cv2.imwrite(str(folder / "reference.png"), ref)
+        cv2.imwrite(str(folder / "matching.png"), mat)
+        np.save(folder / "field.npy", truth)
+        (folder / "run.yaml").write_text(
+            "reference: reference.png\nmatching: matching.png\nground_truth: field.npy\n",
+            encoding="utf-8")
+        for name, extra in (("jacreg default", []),
+                            ("simpleitk-demons", ["--set", "method=simpleitk-demons"])):
+            command = [jacreg_bin, "run", str(folder / "run.yaml"), "-o",
+                       str(folder / name.replace(" ", "-")), "-q", *extra]
+            times[name] = _command_seconds(command)
+            log(f"whole command {size} px {name}: {times[name]:.2f} s")
+    return {"size": size, "times": times}
+
+
+def startup_times() -> dict[str, float]:
+    """Fresh-process times: ``import jacreg``; a small kernel run cold (compiling) and warm.
+
+    The kernel run registers a 256 px pair with ``JACREG_KERNELS=1`` and one
+    iteration per cycle; cold uses an empty ``NUMBA_CACHE_DIR`` (every kernel it
+    uses is compiled), warm the same folder again (loaded from the cache).
+    """
+    python = sys.executable
+    run = ("import numpy as np, jacreg; y, x = np.mgrid[0:256, 0:256]; "
+           "a = np.exp(-((x - 120.0) ** 2 + (y - 128.0) ** 2) / 2000.0); "
+           "b = np.exp(-((x - 124.0) ** 2 + (y - 128.0) ** 2) / 2000.0); "
+           "jacreg.register(a, b, {'stop.max_iterations': 1, 'multiscale.downsample': False})")
+    figures = {"import jacreg": _command_seconds([python, "-c", "import jacreg"])}
+    figures["numpy-path run"] = _command_seconds([python, "-c", run], {"JACREG_KERNELS": "0"})
+    with tempfile.TemporaryDirectory(prefix="jacreg-numba-") as cache:
+        env = {"JACREG_KERNELS": "1", "NUMBA_CACHE_DIR": cache}
+        figures["kernel run, cold"] = _command_seconds([python, "-c", run], env)
+        figures["kernel run, warm"] = _command_seconds([python, "-c", run], env)
+    for name, value in figures.items():
+        log(f"start-up {name}: {value:.2f} s")
+    return figures
+
+
+def scaling_section(data: dict[str, Any]) -> list[str]:
+    """The scaling, whole-command and start-up tables of ``results.md``."""
+    rows = data.get("scaling")
+    if not rows:
+        return []
+    lines = ["### Scaling with the image size", "",
+             f"Generated pairs (`scaling_pair` in this script, never stored): matplotlib's "
+             f"sample photograph resized to each size, under the elastic field of "
+             f"`samples/make_samples.py` (maximum {100 * 2.0 / 32:.2f} % of the side) and a "
+             f"rotation of {SCALING_ANGLE:g} degrees. Each method with its defaults, one after "
+             "the other in this process (all cores to each); wall time of `jacreg.register`. "
+             "Memory: tracemalloc's peak (numpy buffers and Python objects allocated during "
+             f"the call, OpenCV's scratch excepted) of a default run capped at "
+             f"{SCALING_MEMORY_CAP} iterations per cycle, per node.", ""]
+    header = ["size", *[f"{name} s (EPE ratio)" for name in SCALING_METHODS],
+              "jacreg peak B/node"]
+
+    def cell(entry: dict[str, Any]) -> str:
+        if entry.get("error"):
+            return "error"
+        return f"{entry['wall_time_s']:.2f} ({_fmt(entry['epe_ratio'])})"
+
+    lines += table(header, [[f"{r['size']} px", *[cell(r[name]) for name in SCALING_METHODS],
+                             f"{r['bytes_per_node']:.0f}"] for r in rows])
+    command = data.get("whole_command")
+    if command:
+        lines += ["", f"### The whole `jacreg run` command ({command['size']} px)", "",
+                  "A fresh process per command (start-up, reading, the run, every picture and "
+                  "the report), the scaling pair of that size; the second row is the same "
+                  "command with `--set method=simpleitk-demons`.", ""]
+        lines += table(["command", "wall s"],
+                       [[name, f"{value:.2f}"] for name, value in command["times"].items()])
+    startup = data.get("startup")
+    if startup:
+        lines += ["", "### Start-up", "",
+                  "Fresh processes: the import alone; a 256 px run of one iteration per cycle "
+                  "on the numpy path; the same with `JACREG_KERNELS=1`, cold (an empty "
+                  "`NUMBA_CACHE_DIR`: compilation included) and warm (the cache filled).", ""]
+        lines += table(["process", "wall s"],
+                       [[name, f"{value:.2f}"] for name, value in startup.items()])
+    return lines + [""]
+
+
+def run_scaling_section(settings: Settings, quick: bool) -> dict[str, Any]:
+    """Everything :func:`scaling_section` shows."""
+    return {"scaling": run_scaling(settings.scaling_sizes),
+            "whole_command": whole_command(64 if quick else 256),
+            "startup": startup_times()}
+
+
+# ---------------------------------------------------------------------------
 # targets
 
 
@@ -579,6 +806,39 @@ def _decomposition(data):
                    f"({ratio:.2f}x)")
 
 
+def _scaling_row(data, size):
+    return next((r for r in data.get("scaling") or [] if r["size"] == size), None)
+
+
+def _versus_demons(size: int):
+    def measure(data):
+        row = _scaling_row(data, size)
+        if row is None or row["jacreg default"].get("error") or \
+                row["simpleitk-demons"].get("error"):
+            return None
+        ours, theirs = row["jacreg default"]["wall_time_s"], row["simpleitk-demons"]["wall_time_s"]
+        return ours / theirs, f"{ours:.1f} s vs {theirs:.1f} s ({ours / theirs:.1f}x)"
+    return measure
+
+
+def _accuracy_kept(size: int, base: int = 256):
+    def measure(data):
+        row, first = _scaling_row(data, size), _scaling_row(data, base)
+        if row is None or first is None or row["jacreg default"].get("error") or \
+                first["jacreg default"].get("error"):
+            return None
+        value, start = row["jacreg default"]["epe_ratio"], first["jacreg default"]["epe_ratio"]
+        return value - start, f"{value:.3f} vs {start:.3f} at {base} px"
+    return measure
+
+
+def _scaling_memory(data):
+    row = _scaling_row(data, 2048)
+    if row is None:
+        return None
+    return row["bytes_per_node"], f"{row['bytes_per_node']:.0f} B/node (tracemalloc)"
+
+
 TARGETS = [
     Target("global node-updates/s at 512 px", ">= 10 M/s", _rate("global", 512),
            lambda v: v >= 10e6),
@@ -592,6 +852,12 @@ TARGETS = [
            lambda v: v <= 300.0),
     Target("decomposition (+ boundary nodes) per iteration vs the step, 256 px", "<= 1x",
            _decomposition, lambda v: v <= 1.0),
+    *[Target(f"default run vs SimpleITK demons, scaling pair {z} px (wall time)", "<= 1x",
+             _versus_demons(z), lambda v: v <= 1.0) for z in (256, 512, 1024, 2048)],
+    *[Target(f"EPE ratio of the default run at {z} px vs 256 px (scaling pairs)", "no worse",
+             _accuracy_kept(z), lambda v: v <= 0.0) for z in (512, 1024, 2048)],
+    Target("peak memory of a default run at 2048 px (scaling pair)", "<= 300 B/node",
+           _scaling_memory, lambda v: v <= 300.0),
 ]
 
 
@@ -829,7 +1095,7 @@ def speed_section(data: dict[str, Any]) -> list[str]:
             ["optimization step, local (with boundary nodes)",
              f"{1e3 * cost['step_local_s']:.1f}"],
         ])
-    lines += ["", *memory_lines(data["memory"]), "", "### Targets", ""]
+    lines += ["", *memory_lines(data["memory"]), "", *scaling_section(data), "### Targets", ""]
     lines += table(["target", "threshold", "measured", "verdict"],
                    [list(t) for t in data["targets"]])
     return lines + [""]
@@ -889,6 +1155,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--sizes", type=int, nargs="+", default=None, metavar="PX",
                         help="sample sizes of the quality table (default: all of the "
                              "manifest, 32 64 128 256; the 256 px pairs take ~2/3 of the time)")
+    parser.add_argument("--scaling-only", action="store_true",
+                        help="only the scaling, whole-command and start-up tables (default "
+                             "report out/bench-scaling/results.md)")
     parser.add_argument("--memory-probe", nargs=2, metavar=("FOLDER", "OVERRIDES"),
                         help=argparse.SUPPRESS)
     return parser.parse_args(argv)
@@ -900,6 +1169,9 @@ def main(argv: list[str] | None = None) -> None:
         _probe_child(Path(args.memory_probe[0]), args.memory_probe[1])
         return
     settings = QUICK if args.quick else FULL
+    if args.scaling_only:
+        _scaling_only(settings, args)
+        return
     if args.sizes:
         settings = dataclasses.replace(settings, quality_sizes=tuple(sorted(set(args.sizes))))
     default_out = ROOT / ("out/bench-quick" if args.quick else "benchmarks") / "results.md"
@@ -926,6 +1198,7 @@ def main(argv: list[str] | None = None) -> None:
     data["per_run"] = time_per_run((32, 128, 256) if not args.quick else (32,))
     data["decomposition"] = decomposition_cost(256 if not args.quick else 64)
     data["memory"] = run_memory(settings)
+    data.update(run_scaling_section(settings, args.quick))
     data["targets"] = evaluate_targets(data)
     data["elapsed"] = time.perf_counter() - started
     data["load_end"] = _load()
@@ -933,6 +1206,19 @@ def main(argv: list[str] | None = None) -> None:
     print("\n".join(table(["target", "threshold", "measured", "verdict"],
                           [list(t) for t in data["targets"]])))
     log(f"wrote {out} and {csv_path} in {data['elapsed'] / 60:.1f} min")
+
+
+def _scaling_only(settings: Settings, args: argparse.Namespace) -> None:
+    """``--scaling-only``: the scaling section alone, written to its own report."""
+    out = args.out or ROOT / "out/bench-scaling/results.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    data = run_scaling_section(settings, args.quick)
+    elapsed = time.perf_counter() - started
+    head = [f"# jacreg scaling (`{command_line()}`, {elapsed / 60:.1f} min, load average "
+            f"at end {_load()})", ""]
+    out.write_text("\n".join([*head, *scaling_section(data)]), encoding="utf-8")
+    log(f"wrote {out} in {elapsed / 60:.1f} min")
 
 
 if __name__ == "__main__":
