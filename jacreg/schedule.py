@@ -44,6 +44,7 @@ from .core.pyramid import (
     level_settings,
     level_shape,
     level_stop,
+    side_settings,
 )
 from .core.settings import StepSettings
 
@@ -123,9 +124,17 @@ class Event:
 Callback = Callable[[Event], None]
 
 
-def cycle_settings(config: RunConfig, blur: int) -> StepSettings:
-    """The step settings for one cycle (:func:`jacreg.core.pyramid.blur_settings`)."""
-    return blur_settings(core_settings(config).step, blur)
+def cycle_settings(config: RunConfig, blur: int,
+                   shape: tuple[int, int] | None = None) -> StepSettings:
+    """The step settings for one cycle (:func:`jacreg.core.pyramid.blur_settings`).
+
+    With the image's ``shape`` the sigmas first grow with its side
+    (:func:`jacreg.core.pyramid.side_settings`).
+    """
+    step = core_settings(config).step
+    if shape is not None:
+        step = side_settings(step, shape)
+    return blur_settings(step, blur)
 
 
 #: Cycle-end positions of at least this many bytes are kept on disk, not in memory.
@@ -189,7 +198,7 @@ def run_schedule(
         pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
         factor = level_factor(blur, shape, core.multiscale)
         level = level_shape(shape, factor)
-        settings = level_settings(cycle_settings(config, blur), factor)
+        settings = level_settings(cycle_settings(config, blur, shape), factor)
         fields = reference_fields(downsample(pre[0], level), settings)
         nodes = node_features(downsample(pre[1], level), settings,
                               information_scale(settings, factor))

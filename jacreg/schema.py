@@ -170,7 +170,7 @@ class StopConfig(_Section):
     tol: float = Field(1e-3, ge=0, le=1e3,
                        description="Stop a cycle when mean |v| (px) falls below.")
     stall: int = Field(
-        5, ge=0, le=1_000_000,
+        0, ge=0, le=1_000_000,
         description="Stop a full-size cycle after this many iterations without a new lowest "
         "cost (0 = off).",
     )

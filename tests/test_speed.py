@@ -13,7 +13,7 @@ from jacreg.core import optimizer
 from jacreg.core.mesh import identity_positions
 from jacreg.core.objectives import NGF_DELTA, Evaluation, ngf_factors
 from jacreg.core.optimizer import SadOscillation, gradient_step
-from jacreg.core.pyramid import level_stop
+from jacreg.core.pyramid import level_stop, side_settings
 from jacreg.core.sampling import as_complex
 from jacreg.core.settings import StepSettings, StopSettings
 from jacreg.errors import ConfigError
@@ -167,7 +167,7 @@ def test_a_cycle_stalls_after_so_many_iterations_without_a_new_lowest_cost():
     costs = [10.0, 8.0, 7.0, 6.0, 6.5, 6.2, 6.6, 6.1, 6.7, 6.3, 6.8, 6.4, 6.9, 6.5, 7.0]
     assert _stop_iteration(costs, stall=4) == (7, "stalled")
     assert _stop_iteration(costs, stall=0) is None  # off: only the rises count (6 < 10)
-    assert StopSettings().stall == 5  # on by default (full-size cycles: level_stop)
+    assert StopSettings().stall == 0  # off by default (a short schedule loses travel)
     # a new lowest cost restarts the count
     assert _stop_iteration([10.0, 9.0, 9.5, 9.6, 8.0, 8.5, 8.6, 8.7], stall=3) == (7, "stalled")
 
@@ -180,3 +180,24 @@ def test_the_stall_rule_counts_in_full_size_cycles_only():
     stop = StopSettings(stall=5, tol=1e-3)
     assert level_stop(stop, 1).stall == 5
     assert level_stop(stop, 2).stall == 0 and level_stop(stop, 2).tol == pytest.approx(5e-4)
+
+
+# ---------------------------------------------------------------------------
+# the regularizer grows with the image side, like the levels
+
+
+@pytest.mark.parametrize(("side", "scale"), [(32, 1.0), (256, 1.0), (512, 2.0), (2048, 8.0)])
+def test_smoothing_sigmas_grow_with_the_side_above_the_tuned_size(side, scale):
+    config = resolve({}, {}).optimize
+    grown = side_settings(StepSettings.coerce(config), (side, side + 64))
+    assert grown.regularization.elastic_sigma == pytest.approx(2.5 * scale)
+    assert grown.regularization.fluid_sigma == pytest.approx(config.regularization.fluid_sigma
+                                                             * scale)
+
+
+def test_the_thesis_preset_keeps_its_sigmas_at_any_size():
+    thesis = StepSettings.coerce(resolve({"preset": "thesis"}, {}).optimize)
+    assert side_settings(thesis, (2048, 2048)) is thesis
+    fixed = StepSettings.coerce(resolve({}, {"optimize.regularization.scale_with_blur": False})
+                                .optimize)
+    assert side_settings(fixed, (2048, 2048)) is fixed

@@ -93,6 +93,32 @@ def level_stop(stop: StopSettings, factor: int) -> StopSettings:
     return replace(StopSettings.coerce(stop), tol=stop.tol / factor, stall=0)
 
 
+def side_scale(shape: tuple[int, int]) -> float:
+    """``max(1, shorter side / SCALE_SIDE)``: how much larger than the tuned size an image is."""
+    return max(1.0, min(shape) / SCALE_SIDE)
+
+
+def side_settings(config: StepSettings, shape: tuple[int, int]) -> StepSettings:
+    """The step settings with the smoothing sigmas grown with the image (``scale_with_blur``).
+
+    The levels follow the image side (:func:`level_sigma`), so the coarse meshes of
+    a large image are as many nodes across as at :data:`SCALE_SIDE`; sigmas fixed
+    in image pixels would shrink on them to a fraction of a node (at 2048 px the
+    elastic sigma of 2.5 px is 0.16 nodes of the coarsest mesh), leaving the coarse
+    cycles unregularised: a 2048 px pair then ended at EPE ratio 0.44. Scaled by
+    :func:`side_scale`, the regularizer spans the same fraction of the image at any
+    size (0.013 on that pair). Images up to :data:`SCALE_SIDE` are unchanged, and so
+    is every run without ``scale_with_blur`` (the thesis preset).
+    """
+    reg = config.regularization
+    scale = side_scale(shape)
+    if not reg.scale_with_blur or scale == 1.0:
+        return config
+    config = StepSettings.coerce(config)
+    return replace(config, regularization=replace(
+        reg, fluid_sigma=reg.fluid_sigma * scale, elastic_sigma=reg.elastic_sigma * scale))
+
+
 def blur_settings(config: StepSettings, blur: int) -> StepSettings:
     """The step settings of a cycle at blur count ``blur``.
 

@@ -94,7 +94,7 @@ class StopSettings:
     patience: int = 10
     max_iterations: int = 500
     tol: float = 1e-3
-    stall: int = 5
+    stall: int = 0
 
     @classmethod
     def coerce(cls, source: Any) -> StopSettings:
