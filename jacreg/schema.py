@@ -158,6 +158,11 @@ class OptimizeConfig(_Section):
         0.25, ge=0, le=10,
         description="Nodes travel at most this fraction of the image side (0 = no bound).",
     )
+    integrator: Literal["rk4", "heun", "euler"] = Field(
+        "rk4",
+        description="Scheme of a node's own step along the unit descent direction: classical "
+        "Runge-Kutta 4 (4 evaluations per iteration), Heun (2) or Euler (1).",
+    )
 
 
 class StopConfig(_Section):
@@ -165,6 +170,11 @@ class StopConfig(_Section):
     max_iterations: int = Field(500, ge=1, le=1_000_000, description="Iterations per cycle.")
     tol: float = Field(1e-3, ge=0, le=1e3,
                        description="Stop a cycle when mean |v| (px) falls below.")
+    stall: int = Field(
+        0, ge=0, le=1_000_000,
+        description="Stop a full-size cycle after this many iterations without a new lowest "
+        "cost (0 = off).",
+    )
 
 
 class OutputConfig(_Section):
@@ -234,7 +244,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "blur": {"count": 32},
         },
         "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False},
-        "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3},
+        "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0},
         "optimize": {
             "objective": "determinant",
             "step": 0.5,
@@ -248,6 +258,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "keep_inside": False,
             "outside": "zero",
             "max_displacement": 0.0,
+            "integrator": "rk4",
             "regularization": {
                 "kind": "neighbour-average",
                 "weight": 1.0,

@@ -31,6 +31,7 @@ from .objectives import (
     Evaluation,
     NodeFeatures,
     ReferenceFields,
+    compiled_applies,
     evaluate,
     evaluate_rows,
     kernel_arguments,
@@ -60,11 +61,13 @@ def gradient_step(
 ) -> np.ndarray:
     """Each node's own step ``g = w_d * h * RK4(p)`` of the unit descent field.
 
-    One classical Runge–Kutta-4 step of the normalised direction field, so that
-    ``h`` is a length in pixels; ``current`` is the evaluation at ``positions``
-    (the RK4 stage ``k1``), passed in because the caller has it already.
-    ``lengths`` (H, W) gives each node its own ``h`` (adaptive steps); default
-    ``config.step`` for all.
+    One step of the normalised direction field, so that ``h`` is a length in
+    pixels, by ``config.integrator`` (:data:`INTEGRATORS`): classical
+    Runge–Kutta-4 (the default; METHOD section 3), Heun's method (two
+    evaluations) or Euler's (one: the current direction). ``current`` is the
+    evaluation at ``positions`` (the first stage ``k1``), passed in because the
+    caller has it already. ``lengths`` (H, W) gives each node its own ``h``
+    (adaptive steps); default ``config.step`` for all.
     """
     shape = positions.shape[:2]
     positions = np.ascontiguousarray(positions, dtype=np.float32)
@@ -73,10 +76,16 @@ def gradient_step(
         weight[current.free] = 0.0
     if nodes.passive is not None:  # outside the matching mask: no data force (core.masks)
         weight[nodes.passive] = 0.0
+    integrator = getattr(config, "integrator", "rk4")
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"unknown integrator {integrator!r}; one of {', '.join(INTEGRATORS)}")
+    if integrator != "rk4":
+        return _low_order_step(fields, nodes, positions, current, config, lengths, weight,
+                               integrator)
     weight *= np.float32(1.0 / 6.0)
     step = np.empty((*shape, 2), dtype=np.float32)
     code, intensity, plateau = kernel_settings(config)
-    if kernels.available(shape[0] * shape[1]) and code >= 0:  # four evaluations fused per node
+    if compiled_applies(nodes, config, shape[0] * shape[1]):  # four evaluations fused per node
         uniform = lengths is None
         per_node = weight if uniform else np.ascontiguousarray(lengths, dtype=np.float32)
         kernels.rk4_kernel(*kernel_arguments(fields, nodes, config), positions.reshape(-1),
@@ -99,6 +108,34 @@ def gradient_step(
         rk4 += _stage_direction(*stage, k3, h)
         rk4 *= weight[rows] * h
         step[rows] = as_vectors(rk4)
+    return step
+
+
+#: ``optimize.integrator``: the step's scheme, and the direction evaluations it takes per
+#: iteration besides the current one (which the cycle has already).
+INTEGRATORS = {"rk4": 3, "heun": 1, "euler": 0}
+
+
+def _low_order_step(fields, nodes, positions, current, config, lengths, weight, integrator):
+    """:func:`gradient_step` by Euler (``w_d h k1``) or Heun (``w_d h (k1 + k2) / 2``).
+
+    Heun's ``k2`` is the unit direction at ``p + h k1``; ``weight`` is ``w_d``
+    (0 on free nodes). The numpy path only (the kernels fuse RK4's stages).
+    """
+    shape = positions.shape[:2]
+    step = np.empty((*shape, 2), dtype=np.float32)
+    for rows in row_bands(shape):
+        h = np.float32(config.step) if lengths is None else lengths[rows]
+        k1 = as_complex(np.ascontiguousarray(current.direction[rows], dtype=np.float32))
+        if integrator == "heun":
+            start = as_complex(positions[rows])
+            combined = _stage_direction(fields, nodes, rows, start, config, k1, h)
+            combined += k1
+            combined *= np.float32(0.5)
+        else:
+            combined = k1.copy()
+        combined *= weight[rows] * h
+        step[rows] = as_vectors(combined)
     return step
 
 
@@ -168,21 +205,32 @@ class SadOscillation:
     """The thesis's "confidential check" (METHOD section 5).
 
     Counts iterations whose total cost rises above the previous iteration's and
-    reports a stop once the count exceeds ``patience``.
+    reports a stop once the count exceeds ``patience``. With ``stall`` (> 0) a
+    cycle also stops after that many iterations without a new lowest cost: the
+    cycle no longer gains anything (the full-size cycles of a default run reach
+    their lowest cost within a few iterations, then oscillate until the rises
+    add up to ``patience``).
     """
 
     def __init__(self, stop: StopSettings, initial_cost: float) -> None:
         self.stop = stop
         self.previous = initial_cost
         self.rises = 0
+        self.best = initial_cost
+        self.best_iteration = 0
 
     def update(self, iteration: int, cost: float, mean_step: float) -> str | None:
         """Feed one iteration; return the stop reason, or None to go on."""
         if cost > self.previous:
             self.rises += 1
         self.previous = cost
+        if cost < self.best:
+            self.best, self.best_iteration = cost, iteration
         if self.rises > self.stop.patience:
             return "sad-oscillation"
+        stall = getattr(self.stop, "stall", 0)
+        if stall and iteration - self.best_iteration >= stall:
+            return "stalled"
         if mean_step < self.stop.tol:
             return "converged"
         if iteration >= self.stop.max_iterations:

@@ -79,6 +79,7 @@ class StepSettings:
     ncc_radius: int = 2
     mi_bins: int = 16
     max_displacement: float = 0.25
+    integrator: str = "rk4"
 
     @classmethod
     def coerce(cls, source: Any) -> StepSettings:
@@ -93,6 +94,7 @@ class StopSettings:
     patience: int = 10
     max_iterations: int = 500
     tol: float = 1e-3
+    stall: int = 0
 
     @classmethod
     def coerce(cls, source: Any) -> StopSettings:
