@@ -5,6 +5,8 @@ difference and the |G - m| |G + m| form, its exact zeros at G = ±m, and the
 integrators' positions on fields whose exact solution is known.
 """
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -114,7 +116,8 @@ def _integrated(monkeypatch, integrator, h=0.5):
                          direction=_circulation(positions.astype(np.float64)).astype(np.float32),
                          free=None)
     config = StepSettings(step=h, integrator=integrator)
-    step = gradient_step(None, None, positions, current, config)
+    nodes = SimpleNamespace(passive=None, similarity=None)  # no mask, SSD: only what is read
+    step = gradient_step(None, nodes, positions, current, config)
     return positions.astype(np.float64), step
 
 
