@@ -82,6 +82,11 @@ class Registration:
         The pre-alignment (``prealign``): reference pixel (x, y, 1) to matching pixel
         (x, y). The mesh positions (``original``, ``final``) are then in the frame of
         the pre-aligned matching image; ``field`` is of the composed map.
+    similarity_used : str, optional
+        The intensity term that ran (``ssd``, ``ncc``, ``mi``; ``none`` when off), after
+        ``optimize.similarity: auto`` was decided; None for the baselines.
+    intensity_mismatch : float, optional
+        The figure ``auto`` decided on (:func:`jacreg.core.modality.intensity_mismatch`).
     """
 
     config: RunConfig
@@ -105,6 +110,8 @@ class Registration:
     metrics: dict[str, Any] = field(default_factory=dict)
     warped_by_mesh: bool = True
     prealign_matrix: np.ndarray | None = None
+    similarity_used: str | None = None
+    intensity_mismatch: float | None = None
 
     @property
     def warped(self) -> np.ndarray:
@@ -230,6 +237,10 @@ def compute_metrics(
         "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
         "jacreg_version": __version__,
     }
+    if result.similarity_used is not None:  # the Jacobian method's, after similarity: auto
+        metrics["similarity_used"] = result.similarity_used
+    if result.intensity_mismatch is not None:
+        metrics["intensity_mismatch"] = result.intensity_mismatch
     before, after = metrics["mi_image_before"], metrics["mi_image_after"]
     metrics["diverged"] = bool(after < (1 - DIVERGED_MI) * before)
     if metrics["diverged"]:

@@ -146,10 +146,12 @@ class OptimizeConfig(_Section):
         description="What the reference's fields read outside the image: the border's values, "
         "or zero (the thesis preset: a node that leaves the image stops).",
     )
-    similarity: Literal["ssd", "ncc", "mi"] = Field(
-        "ssd",
+    similarity: Literal["auto", "ssd", "ncc", "mi"] = Field(
+        "auto",
         description="Intensity term weighted by intensity_weight: SSD (R(p) - M_k)^2, local "
-        "NCC^2 (ANTs CC) or mutual information (Mattes); ncc and mi work across modalities.",
+        "NCC^2 (ANTs CC) or mutual information (Mattes); ncc and mi work across modalities. "
+        "auto: ssd when the pair has one contrast (intensity distributions alike), else the "
+        "intensity term off with ngf-relative, damping 0.2 (metrics: similarity_used).",
     )
     ncc_radius: int = Field(2, ge=1, le=50, description="Window radius (px) of similarity: ncc.")
     mi_bins: int = Field(16, ge=4, le=256, description="Histogram bins per image (similarity mi).")
@@ -232,6 +234,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "damping": THESIS_DAMPING,
             "plateau_threshold": 0.0,
             "intensity_weight": 0.0,
+            "similarity": "ssd",
             "adaptive_step": False,
             "fold_guard": False,
             "near_zero": 1e-9,

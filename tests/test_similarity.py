@@ -157,7 +157,8 @@ def test_inverted_translated_pair_recovers_the_translation(similarity):
     assert result.metrics["diverged"] is False  # the MI-based check holds across contrasts
     with pytest.warns(JacregWarning, match="less similar than not moving"):
         # the same pair with today's SSD term is driven away, and the check says so
-        ssd = jacreg.register(reference, inverted, QUICK, ground_truth=field)
+        ssd = jacreg.register(reference, inverted, {**QUICK, "optimize.similarity": "ssd"},
+                              ground_truth=field)
     assert ssd.metrics["epe_ratio"] > 1.0 and ssd.metrics["diverged"] is True
 
 
@@ -179,7 +180,8 @@ def test_max_displacement_bounds_a_run_driven_far_away():
     reference, matching, field = _sample(32, "photo_translation")
     with pytest.warns(JacregWarning):  # both runs are worse than not moving
         runs = {bound: jacreg.register(reference, 255 - matching,
-                                       {**QUICK, "optimize.max_displacement": bound})
+                                       {**QUICK, "optimize.similarity": "ssd",
+                                        "optimize.max_displacement": bound})
                 for bound in (0.0, 0.05)}
     travel = {bound: np.abs(run.final - run.original).max() for bound, run in runs.items()}
     assert travel[0.0] > 3.0  # unbounded, nodes travel further than the bound

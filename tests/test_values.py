@@ -182,15 +182,18 @@ def test_a_run_worse_than_not_moving_warns_and_says_diverged(smooth_pair):
     assert result.metrics["ncc_after"] >= result.metrics["ncc_before"]
     with pytest.warns(JacregWarning,
                       match=r"less similar than not moving \(mutual information \d\.\d\d -> "):
-        # inverted contrast: the SSD intensity term drives the mesh off the blobs
-        result = jacreg.register(reference, 1.0 - matching, settings)
+        # inverted contrast: the SSD intensity term (pinned: auto would not use it here)
+        # drives the mesh off the blobs
+        result = jacreg.register(reference, 1.0 - matching,
+                                 {**settings, "optimize.similarity": "ssd"})
     assert result.metrics["diverged"] is True
     assert result.metrics["mi_image_after"] < 0.98 * result.metrics["mi_image_before"]
 
 
 @pytest.mark.slow
 def test_the_cli_shows_divergence_as_one_warning_line(runner, write_config, tmp_path):
-    path = write_config({**sample_paths("elastic_inverted"), **FAST})
+    path = write_config({**sample_paths("elastic_inverted"), **FAST,
+                         "optimize": {"similarity": "ssd"}})  # auto would not diverge
     result = runner.invoke(main, ["run", str(path), "-o", str(tmp_path / "out"), "-q"])
     assert result.exit_code == 0, result.output
     lines = result.stderr.splitlines()

@@ -75,7 +75,7 @@ class StepSettings:
     gradient: str = "central"
     keep_inside: bool = True
     outside: str = "replicate"
-    similarity: str = "ssd"
+    similarity: str = "auto"
     ncc_radius: int = 2
     mi_bins: int = 16
     max_displacement: float = 0.25

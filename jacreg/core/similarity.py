@@ -230,9 +230,14 @@ SIMILARITIES: dict[str, Similarity] = {
 
 
 def similarity_of(config) -> Similarity | None:
-    """The :class:`Similarity` of ``config.similarity``, None for ``ssd`` (today's inline term)."""
+    """The :class:`Similarity` of ``config.similarity``, None for ``ssd`` (today's inline term).
+
+    ``auto`` is decided per pair before the run (:mod:`jacreg.core.modality`,
+    :func:`jacreg.methods.jacobian.resolve_similarity`); the core, which sees one
+    level's arrays, reads an undecided ``auto`` as ``ssd``.
+    """
     name = getattr(config, "similarity", "ssd")
-    if name == "ssd":
+    if name in ("ssd", "auto"):
         return None
     try:
         return SIMILARITIES[name]

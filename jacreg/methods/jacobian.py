@@ -12,6 +12,7 @@ import numpy as np
 
 from ..config import OptimizeConfig, RunConfig
 from ..core.mesh import identity_positions, render
+from ..core.modality import INTENSITY_FREE, ModalityCheck, check_modality
 from ..core.objectives import evaluate
 from ..result import CycleSummary, Registration, compute_metrics, history_row
 from ..schedule import Callback, CycleEnd, ScheduleOutcome, run_schedule
@@ -43,13 +44,14 @@ def register_jacobian(
     Registration
     """
     started = time.perf_counter()
-    outcome = run_schedule(reference, matching, config, callback=callback)
+    chosen, check = resolve_similarity(reference, matching, config)
+    outcome = run_schedule(reference, matching, chosen, callback=callback)
     cycles = outcome.cycles
     original = identity_positions(reference.shape)
     final = cycles[-1].positions
     # the objective's figures first, so the fields are freed before the rendering
-    sad_start, cost_start = _objective_totals(outcome, original, config.optimize)
-    sad_end, cost_end = _objective_totals(outcome, final, config.optimize)
+    sad_start, cost_start = _objective_totals(outcome, original, chosen.optimize)
+    sad_end, cost_end = _objective_totals(outcome, final, chosen.optimize)
     outcome.fields = outcome.nodes = None
     rendering = render(matching, final)
     history, snapshots = _history(cycles)
@@ -74,6 +76,8 @@ def register_jacobian(
         cycle_classes=[c.classes for c in cycles],
         cycle_crossings=[c.crossings for c in cycles],
         snapshots=snapshots,
+        similarity_used=similarity_used(chosen.optimize),
+        intensity_mismatch=None if check is None else check.mismatch,
     )
     result.metrics = compute_metrics(
         result,
@@ -83,6 +87,30 @@ def register_jacobian(
         wall_time_s=time.perf_counter() - started,
     )
     return result
+
+
+def resolve_similarity(reference: np.ndarray, matching: np.ndarray, config: RunConfig
+                       ) -> tuple[RunConfig, ModalityCheck | None]:
+    """``config`` with ``optimize.similarity: auto`` decided for this pair.
+
+    On a pair of one contrast (:class:`jacreg.core.modality.ModalityCheck`) auto is
+    the SSD term with the configured weight; otherwise the intensity term is
+    switched off and the objective set as :data:`jacreg.core.modality.INTENSITY_FREE`
+    says. Other values of ``similarity`` come back unchanged (check None).
+    """
+    if config.optimize.similarity != "auto":
+        return config, None
+    check = check_modality(reference, matching)
+    update: dict = {"similarity": "ssd"}
+    if not check.same_contrast:
+        update.update(INTENSITY_FREE)
+    optimize = config.optimize.model_copy(update=update)
+    return config.model_copy(update={"optimize": optimize}), check
+
+
+def similarity_used(optimize: OptimizeConfig) -> str:
+    """``metrics.json``'s ``similarity_used``: the intensity term that ran, ``none`` if off."""
+    return "none" if optimize.intensity_weight <= 0 else optimize.similarity
 
 
 def _history(cycles: list[CycleEnd]) -> tuple[list[dict], list[tuple[int, np.ndarray]]]:

@@ -80,6 +80,10 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "mi_image_after": "mutual information of reference and warped over the whole image "
                       "(uncovered pixels as 0); diverged compares the two",
     "diverged": "true when ncc_after is more than 0.01 below ncc_before",
+    "similarity_used": "intensity term that ran (ssd, ncc, mi; none = off), after "
+                       "optimize.similarity: auto",
+    "intensity_mismatch": "distance of the two intensity distributions (reference std); "
+                          "auto uses ssd below 0.2",
     "epe_mean": "mean end-point error against the ground truth, px (10% border excluded)",
     "epe_identity": "the same for a zero field, px",
     "epe_ratio": "epe_mean / epe_identity (below 1: better than not moving)",

@@ -1,0 +1,114 @@
+"""Does the SSD intensity term fit a pair? ``optimize.similarity: auto`` (issue 14).
+
+The SSD term ``(R(p) - M_k)^2`` assumes that the two images show the scene with
+the same intensities. When they do, it is the most accurate term jacreg has;
+when they do not (an inverted, remapped or other-channel image), it pulls every
+node the wrong way. ``auto`` decides from the pair itself, before the run:
+
+- **intensity mismatch**: the mean distance between the two images' quantile
+  functions (the 1-Wasserstein distance of the two intensity distributions, the
+  marginals of the joint histogram), in units of the reference's standard
+  deviation. A motion moves content but keeps its intensities, so this is
+  nearly 0 for any pair of one contrast, whatever the motion, and large for
+  another contrast: measured on the samples after a 1 px blur, at most 0.064
+  on the mono-modal pairs (0.047 without noise; Gaussian noise of 0.05 added
+  to both images) and at least 0.55 on the multi-modal ones;
+- **rank correlation** (Spearman) of the two blurred images: positive for one
+  contrast (at least 0.23 on the mono-modal samples, noisy ones included), so
+  that an image whose histogram is symmetric, inverted, is not taken for itself.
+
+The SSD term is used when the mismatch is below :data:`MISMATCH_LIMIT` and the
+correlation positive; otherwise the intensity term is switched off and the
+gradient-structure objective, which is contrast-invariant, registers alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+#: Above this intensity mismatch (reference standard deviations) the SSD term does not fit.
+MISMATCH_LIMIT = 0.2
+
+#: Blur (px) of both images before the statistics: noise and aliasing weigh less.
+STATISTICS_SIGMA = 1.0
+
+#: Quantiles compared by :func:`intensity_mismatch`.
+QUANTILES = np.linspace(0.0, 1.0, 101)
+
+#: Pixels used for the rank correlation at most (a regular subsample of larger images).
+RANK_PIXELS = 65536
+
+
+@dataclass(frozen=True)
+class ModalityCheck:
+    """The figures behind the automatic choice and the choice itself."""
+
+    mismatch: float
+    correlation: float
+
+    @property
+    def same_contrast(self) -> bool:
+        """True when the SSD intensity term fits the pair."""
+        return self.mismatch < MISMATCH_LIMIT and self.correlation > 0.0
+
+
+def _smoothed(image: np.ndarray) -> np.ndarray:
+    """``image`` as float32, blurred by :data:`STATISTICS_SIGMA`."""
+    return cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), STATISTICS_SIGMA)
+
+
+def intensity_mismatch(reference: np.ndarray, matching: np.ndarray) -> float:
+    """Mean ``|Q_R(q) - Q_M(q)|`` over the quantiles, divided by the reference's std.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W)
+        The pair (any scale, the same for both).
+
+    Returns
+    -------
+    float
+        0 for two images of one intensity distribution; a flat reference counts
+        with a standard deviation of 1e-6.
+    """
+    ref, mat = _smoothed(reference), _smoothed(matching)
+    distance = np.abs(np.quantile(ref, QUANTILES) - np.quantile(mat, QUANTILES)).mean()
+    return float(distance / max(float(ref.std()), 1e-6))
+
+
+def _ranks(values: np.ndarray) -> np.ndarray:
+    """Ranks ``0 .. n - 1`` of a flat array (ties broken by position; blurred data has few)."""
+    ranks = np.empty(values.size, np.float64)
+    ranks[np.argsort(values, kind="stable")] = np.arange(values.size)
+    return ranks
+
+
+def rank_correlation(reference: np.ndarray, matching: np.ndarray) -> float:
+    """Spearman correlation of the two blurred images (0 when either is flat)."""
+    ref, mat = _smoothed(reference).ravel(), _smoothed(matching).ravel()
+    if np.ptp(ref) == 0 or np.ptp(mat) == 0:
+        return 0.0
+    stride = max(1, ref.size // RANK_PIXELS)
+    ref, mat = _ranks(ref[::stride]), _ranks(mat[::stride])
+    ref -= ref.mean()
+    mat -= mat.mean()
+    return float((ref * mat).sum() / np.sqrt((ref * ref).sum() * (mat * mat).sum()))
+
+
+def check_modality(reference: np.ndarray, matching: np.ndarray) -> ModalityCheck:
+    """The figures of :class:`ModalityCheck` for a pair (as it enters the elastic stage)."""
+    return ModalityCheck(intensity_mismatch(reference, matching),
+                         rank_correlation(reference, matching))
+
+
+#: ``optimize`` keys that ``similarity: auto`` sets on a pair of different contrasts: the
+#: intensity term off, and the contrast-invariant NGF (``eps`` relative to each image's
+#: mean gradient norm) with the damping measured best without it (README, multi-modal).
+INTENSITY_FREE: dict[str, object] = {
+    "intensity_weight": 0.0,
+    "objective": "ngf-relative",
+    "damping": 0.2,
+}

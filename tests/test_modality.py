@@ -1,0 +1,112 @@
+"""optimize.similarity: auto: the pair decides whether the SSD intensity term applies."""
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import jacreg
+from jacreg.core import prealign
+from jacreg.core.modality import MISMATCH_LIMIT, check_modality, intensity_mismatch
+
+SAMPLES = Path(__file__).parents[1] / "samples"
+ENTRIES = [e for e in json.loads((SAMPLES / "manifest.json").read_text()) if e.get("field")]
+
+#: Short runs: a few cycles of few iterations (the pairs move by ~2 px).
+QUICK = {"preprocess.blur.count": 4, "multiscale.step": 2, "stop.max_iterations": 60}
+
+
+def _pair(entry):
+    """``(reference, matching)`` of a manifest entry on [0, 1] (float64)."""
+    return tuple(cv2.imread(str(SAMPLES / entry[k]), 0) / 255.0 for k in ("reference", "matching"))
+
+
+def _sample(size, pair):
+    entry = next(e for e in ENTRIES if e["size"] == size and e["pair"] == pair)
+    return (*_pair(entry), np.load(SAMPLES / entry["field"]))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.05])
+def test_every_mono_pair_keeps_ssd_and_every_multi_pair_goes_intensity_free(noise):
+    """On every sample, also with Gaussian noise of 0.05 on both images."""
+    rng = np.random.default_rng(7)
+    wrong = []
+    for entry in ENTRIES:
+        reference, matching = (im + noise * rng.standard_normal(im.shape) for im in _pair(entry))
+        check = check_modality(reference, matching)
+        if check.same_contrast != (entry["modality"] == "mono"):
+            wrong.append((entry["size"], entry["pair"], check))
+    assert not wrong
+    assert {e["modality"] for e in ENTRIES} == {"mono", "multi"}
+
+
+@pytest.mark.parametrize("pair", ["phantom_rot10", "elastic_inverted", "photo_channels"])
+def test_the_choice_is_the_same_after_a_prealignment(pair):
+    """A rotated + scaled matching (as prealign resamples it) keeps its intensity distribution."""
+    reference, matching, _ = _sample(64, pair)
+    moved = prealign.resample(matching, prealign.similarity_matrix(20.0, 1.1, (2.0, -1.0),
+                                                                   matching.shape))
+    assert check_modality(reference, moved).same_contrast == check_modality(
+        reference, matching).same_contrast
+
+
+def test_mismatch_is_zero_for_one_distribution_and_large_for_an_inversion():
+    reference, matching, _ = _sample(32, "photo_translation")
+    assert intensity_mismatch(reference, reference) == 0.0
+    assert intensity_mismatch(reference, matching) < 0.25 * MISMATCH_LIMIT
+    assert intensity_mismatch(reference, 1.0 - matching) > 2 * MISMATCH_LIMIT
+
+
+def test_a_symmetric_histogram_inverted_is_not_taken_for_the_same_contrast():
+    """The distributions of I and 1 - I agree when I's is symmetric; the rank sign does not."""
+    y, x = np.mgrid[0:32, 0:32]
+    image = 0.5 + 0.4 * np.sin(x / 3.0) * np.cos(y / 4.0)
+    check = check_modality(image, 1.0 - image)
+    assert check.mismatch < MISMATCH_LIMIT and check.correlation < -0.9
+    assert not check.same_contrast
+
+
+@pytest.mark.parametrize("size", [32, 64])
+def test_the_defaults_register_an_inverted_pair(size):
+    """The defaults (auto) on an inverted pair: the intensity term off, EPE ratio < 0.5."""
+    reference, matching, field = _sample(size, "photo_translation")
+    result = jacreg.register(reference, 1.0 - matching, QUICK, ground_truth=field)
+    assert result.metrics["similarity_used"] == "none"
+    assert result.metrics["intensity_mismatch"] > MISMATCH_LIMIT
+    assert result.metrics["epe_ratio"] < 0.5
+    assert result.metrics["diverged"] is False
+
+
+def test_the_defaults_keep_ssd_on_a_mono_pair_as_an_explicit_ssd_run():
+    reference, matching, field = _sample(32, "elastic")
+    auto = jacreg.register(reference, matching, QUICK, ground_truth=field)
+    ssd = jacreg.register(reference, matching, {**QUICK, "optimize.similarity": "ssd"},
+                          ground_truth=field)
+    assert auto.metrics["similarity_used"] == ssd.metrics["similarity_used"] == "ssd"
+    assert "intensity_mismatch" not in ssd.metrics  # only auto decides
+    np.testing.assert_array_equal(auto.final, ssd.final)
+
+
+def test_the_choice_is_made_on_the_prealigned_pair_and_reported():
+    reference, matching, field = _sample(32, "photo_translation")
+    result = jacreg.register(reference, 1.0 - matching, {**QUICK, "prealign": "translation"},
+                             ground_truth=field)
+    assert result.metrics["similarity_used"] == "none"
+    assert result.metrics["epe_ratio"] < 0.5
+
+
+@pytest.mark.filterwarnings("ignore::jacreg.errors.JacregWarning")  # the thesis may diverge
+def test_the_thesis_preset_pins_the_intensity_term_off():
+    from jacreg.methods import as_config
+
+    thesis = as_config({"preset": "thesis"})
+    assert thesis.optimize.similarity == "ssd" and thesis.optimize.intensity_weight == 0.0
+    reference, matching, _ = _sample(32, "phantom_rot10_inverted")
+    result = jacreg.register(reference, matching,
+                             {"preset": "thesis", "preprocess.blur.count": 2,
+                              "preprocess.perona_malik.iterations": 0,
+                              "stop.max_iterations": 5})
+    assert result.metrics["similarity_used"] == "none"
+    assert "intensity_mismatch" not in result.metrics
