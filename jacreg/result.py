@@ -17,6 +17,7 @@ import numpy as np
 from ._version import __version__
 from .core.mesh import FILL_VALUE, Rendering, fold_fraction, rasterize
 from .core.metrics import endpoint_error, map_jacobian_min, mse, mutual_information, ncc
+from .core.modality import edge_alignment
 from .core.prealign import resample
 from .errors import JacregWarning
 
@@ -193,6 +194,12 @@ DIVERGED_NCC = 0.01
 #: this fraction of it (MI, unlike the NCC, does not depend on the pair's contrasts).
 DIVERGED_MI = 0.02
 
+#: ``diverged``: the warped image's edges run along the reference's less than this
+#: (:func:`jacreg.core.modality.edge_alignment`). Measured with the defaults at 32-128 px: at
+#: least 0.95 on the samples (Gaussian noise up to 0.05 included), at most 0.896 on pairs of
+#: unrelated images, whose mutual information the registration still raises (up to 1.5x).
+EDGES_ALIGNED = 0.92
+
 
 def compute_metrics(
     result: Registration,
@@ -241,9 +248,23 @@ def compute_metrics(
         metrics["similarity_used"] = result.similarity_used
     if result.intensity_mismatch is not None:
         metrics["intensity_mismatch"] = result.intensity_mismatch
+    # the covered pixels off the mesh's rim (whose rasterised edge is no image edge)
+    inner = cv2.erode(covered.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    metrics["edge_alignment_before"] = edge_alignment(ref, mat)
+    metrics["edge_alignment_after"] = edge_alignment(ref, warped, inner)
     before, after = metrics["mi_image_before"], metrics["mi_image_after"]
-    metrics["diverged"] = bool(after < (1 - DIVERGED_MI) * before)
-    if metrics["diverged"]:
+    less_similar = bool(after < (1 - DIVERGED_MI) * before)
+    unaligned = bool(metrics["edge_alignment_after"] < EDGES_ALIGNED)  # False for NaN
+    metrics["diverged"] = less_similar or unaligned
+    if unaligned and not less_similar:
+        warnings.warn(
+            "the registration did not align the images' edges (edge alignment "
+            f"{metrics['edge_alignment_after']:.2f}, below {EDGES_ALIGNED}): the images may be "
+            "unrelated, and the result is probably not usable"
+            + ("; the thesis preset can do this by design"
+               if result.config.preset == "thesis" else ""),
+            JacregWarning, stacklevel=4)
+    elif less_similar:
         warnings.warn(
             "the registration made the images less similar than not moving (mutual information "
             f"{before:.2f} -> {after:.2f}); the result is "

@@ -110,3 +110,44 @@ def test_the_thesis_preset_pins_the_intensity_term_off():
                               "stop.max_iterations": 5})
     assert result.metrics["similarity_used"] == "none"
     assert "intensity_mismatch" not in result.metrics
+
+
+# ---------------------------------------------------------------------------
+# divergence on unrelated images (the edge alignment)
+
+
+def test_edge_alignment_is_invariant_to_the_contrast_and_drops_with_a_shift():
+    from jacreg.core.modality import edge_alignment
+
+    reference, matching, _ = _sample(64, "photo_translation")
+    value = edge_alignment(reference, reference)
+    assert value == pytest.approx(1.0)
+    for remap in (1.0 - reference, 0.3 * reference + 0.5, -2.0 * reference):
+        assert edge_alignment(reference, remap) == pytest.approx(value, rel=1e-5)
+    assert edge_alignment(reference, np.roll(reference, 6, axis=1)) < 0.8
+    assert np.isnan(edge_alignment(reference, np.full_like(reference, 0.5)))
+
+
+@pytest.mark.parametrize(("reference", "matching"), [
+    ("elastic", "photo_channels"), ("photo_translation", "elastic")])
+def test_registering_two_unrelated_images_is_flagged_diverged(reference, matching):
+    """The registration raises the pair's mutual information, but cannot align the edges."""
+    from jacreg.errors import JacregWarning
+    from jacreg.result import EDGES_ALIGNED
+
+    fixed, _, _ = _sample(32, reference)
+    _, moving, _ = _sample(32, matching)
+    with pytest.warns(JacregWarning, match="did not align the images' edges"):
+        result = jacreg.register(fixed, moving, QUICK)
+    assert result.metrics["mi_image_after"] > 0.98 * result.metrics["mi_image_before"]
+    assert result.metrics["edge_alignment_after"] < EDGES_ALIGNED
+    assert result.metrics["diverged"] is True
+
+
+@pytest.mark.parametrize("pair", ["phantom_rot10_t2bias", "photo_channels", "elastic"])
+def test_a_good_registration_is_not_flagged(pair):
+    reference, matching, field = _sample(32, pair)
+    result = jacreg.register(reference, matching, QUICK, ground_truth=field)
+    assert result.metrics["epe_ratio"] < 1.0
+    assert result.metrics["edge_alignment_after"] > 0.95
+    assert result.metrics["diverged"] is False

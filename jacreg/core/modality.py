@@ -112,3 +112,39 @@ INTENSITY_FREE: dict[str, object] = {
     "objective": "ngf-relative",
     "damping": 0.2,
 }
+
+
+#: Blur (px) of both images before :func:`edge_alignment` (noise and aliasing weigh less).
+ALIGNMENT_SIGMA = 1.0
+
+
+def edge_alignment(reference: np.ndarray, other: np.ndarray,
+                   mask: np.ndarray | None = None) -> float:
+    """How parallel the two images' edges run: ``sum <gR, gO>^2 / sum |gR|^2 |gO|^2``.
+
+    The gradient-weighted mean of ``cos^2`` of the angle between the two
+    gradients (both images blurred by :data:`ALIGNMENT_SIGMA`): 1 where every
+    edge of one runs along an edge of the other, whatever the contrasts (sign
+    and scale of either image drop out); about 0.5-0.65 for unrelated images.
+
+    Parameters
+    ----------
+    reference, other : ndarray, shape (H, W)
+    mask : ndarray of bool, shape (H, W), optional
+        The pixels counted (e.g. those the deformed mesh covers).
+
+    Returns
+    -------
+    float
+        NaN when the two images share no gradient (nothing to judge).
+    """
+    ref, oth = (cv2.GaussianBlur(np.asarray(im, np.float32), (0, 0), ALIGNMENT_SIGMA)
+                for im in (reference, other))
+    rx, ry = np.gradient(ref, axis=1), np.gradient(ref, axis=0)
+    ox, oy = np.gradient(oth, axis=1), np.gradient(oth, axis=0)
+    inner = (rx * ox + ry * oy) ** 2
+    norms = (rx * rx + ry * ry) * (ox * ox + oy * oy)
+    if mask is not None:
+        inner, norms = inner[mask], norms[mask]
+    total = float(norms.sum(dtype=np.float64))
+    return float(inner.sum(dtype=np.float64)) / total if total > 1e-20 else float("nan")

@@ -79,7 +79,12 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "mi_image_before": "mutual information of reference and matching over the whole image",
     "mi_image_after": "mutual information of reference and warped over the whole image "
                       "(uncovered pixels as 0); diverged compares the two",
-    "diverged": "true when ncc_after is more than 0.01 below ncc_before",
+    "diverged": "true when mi_image_after is more than 2 % below mi_image_before, or "
+                "edge_alignment_after is below 0.92 (unrelated images)",
+    "edge_alignment_before": "how parallel the edges of reference and matching run "
+                             "(gradient-weighted mean cos^2, 1 = all along each other)",
+    "edge_alignment_after": "the same for reference and warped (covered pixels); "
+                            "diverged below 0.92",
     "similarity_used": "intensity term that ran (ssd, ncc, mi; none = off), after "
                        "optimize.similarity: auto",
     "intensity_mismatch": "distance of the two intensity distributions (reference std); "
