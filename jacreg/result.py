@@ -24,6 +24,7 @@ from .core.metrics import (
     mutual_information,
     ncc,
 )
+from .core.modality import edge_alignment
 from .core.prealign import resample
 from .errors import JacregWarning
 
@@ -92,6 +93,11 @@ class Registration:
     reference_mask, matching_mask : ndarray of bool, shape (H, W), optional
         The masks of the run (True inside; None: no mask or all inside). The
         metrics are computed over the reference mask (:func:`compute_metrics`).
+    similarity_used : str, optional
+        The intensity term that ran (``ssd``, ``ncc``, ``mi``; ``none`` when off), after
+        ``optimize.similarity: auto`` was decided; None for the baselines.
+    intensity_mismatch : float, optional
+        The figure ``auto`` decided on (:func:`jacreg.core.modality.intensity_mismatch`).
     """
 
     config: RunConfig
@@ -117,6 +123,8 @@ class Registration:
     prealign_matrix: np.ndarray | None = None
     reference_mask: np.ndarray | None = None
     matching_mask: np.ndarray | None = None
+    similarity_used: str | None = None
+    intensity_mismatch: float | None = None
 
     @property
     def warped(self) -> np.ndarray:
@@ -198,6 +206,12 @@ DIVERGED_NCC = 0.01
 #: this fraction of it (MI, unlike the NCC, does not depend on the pair's contrasts).
 DIVERGED_MI = 0.02
 
+#: ``diverged``: the warped image's edges run along the reference's less than this
+#: (:func:`jacreg.core.modality.edge_alignment`). Measured with the defaults at 32-128 px: at
+#: least 0.95 on the samples (Gaussian noise up to 0.05 included), at most 0.896 on pairs of
+#: unrelated images, whose mutual information the registration still raises (up to 1.5x).
+EDGES_ALIGNED = 0.92
+
 
 def compute_metrics(
     result: Registration,
@@ -251,9 +265,32 @@ def compute_metrics(
         "jacreg_version": __version__,
         "mask_fraction": 1.0 if inside is None else float(inside.mean()),
     }
+    if result.similarity_used is not None:  # the Jacobian method's, after similarity: auto
+        metrics["similarity_used"] = result.similarity_used
+    if result.intensity_mismatch is not None:
+        metrics["intensity_mismatch"] = result.intensity_mismatch
+    # on the whole images (edges need their 2-D neighbourhood), counted over the covered
+    # pixels off the mesh's rim (whose rasterised edge is no image edge) inside the mask
+    covered_2d = result.rendering.covered
+    inner = cv2.erode(covered_2d.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    if inside is not None:
+        inner &= inside
+    metrics["edge_alignment_before"] = edge_alignment(result.reference, result.matching, inside)
+    metrics["edge_alignment_after"] = edge_alignment(result.reference, result.rendering.warped,
+                                                     inner)
     before, after = metrics["mi_image_before"], metrics["mi_image_after"]
-    metrics["diverged"] = bool(after < (1 - DIVERGED_MI) * before)
-    if metrics["diverged"]:
+    less_similar = bool(after < (1 - DIVERGED_MI) * before)
+    unaligned = bool(metrics["edge_alignment_after"] < EDGES_ALIGNED)  # False for NaN
+    metrics["diverged"] = less_similar or unaligned
+    if unaligned and not less_similar:
+        warnings.warn(
+            "the registration did not align the images' edges (edge alignment "
+            f"{metrics['edge_alignment_after']:.2f}, below {EDGES_ALIGNED}): the images may be "
+            "unrelated, and the result is probably not usable"
+            + ("; the thesis preset can do this by design"
+               if result.config.preset == "thesis" else ""),
+            JacregWarning, stacklevel=4)
+    elif less_similar:
         warnings.warn(
             "the registration made the images less similar than not moving (mutual information "
             f"{before:.2f} -> {after:.2f}); the result is "
