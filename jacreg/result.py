@@ -82,6 +82,9 @@ class Registration:
         The pre-alignment (``prealign``): reference pixel (x, y, 1) to matching pixel
         (x, y). The mesh positions (``original``, ``final``) are then in the frame of
         the pre-aligned matching image; ``field`` is of the composed map.
+    prealign_kept : str, optional
+        The pre-alignment model the guard kept (:func:`jacreg.core.prealign.guarded_estimate`):
+        ``"none"`` when nothing was kept or nothing was asked for.
     """
 
     config: RunConfig
@@ -105,6 +108,7 @@ class Registration:
     metrics: dict[str, Any] = field(default_factory=dict)
     warped_by_mesh: bool = True
     prealign_matrix: np.ndarray | None = None
+    prealign_kept: str | None = None
 
     @property
     def warped(self) -> np.ndarray:
@@ -226,6 +230,7 @@ def compute_metrics(
         "cycles": [vars(c) for c in result.cycles],
         "prealign_matrix": (np.eye(2, 3) if result.prealign_matrix is None
                             else result.prealign_matrix).tolist(),
+        "prealign_kept": result.prealign_kept or "none",
         "wall_time_s": wall_time_s,
         "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
         "jacreg_version": __version__,

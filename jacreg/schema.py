@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field
 ApplyTo = Literal["both", "reference", "matching", "none"]
 Mode = Literal["global", "local-rigid", "local-non-rigid"]
 Method = Literal["jacobian", "opencv-dis", "opencv-farneback", "simpleitk-demons"]
-Prealign = Literal["none", "translation", "rigid", "similarity", "affine"]
+Prealign = Literal["none", "translation", "rigid", "similarity", "affine", "auto"]
 
 #: The thesis's determinant threshold of 1 on a 0..255 scale, on the [0, 1] scale used here.
 THESIS_DAMPING = 1.0 / 255.0**2

@@ -204,3 +204,106 @@ def test_prealign_key_registers_a_large_rotation_and_every_output_is_of_the_comp
     applied = warp_image(read_run_map(out), matching)
     written = cv2.imread(str(out / "warped.png"), cv2.IMREAD_GRAYSCALE)
     assert np.abs(applied.astype(int) - written.astype(int))[result.rendering.covered].max() <= 1
+
+
+# --- the guard: a model is kept only where it makes the pair measurably more alike ---------
+
+
+def _gray(name: str, size: int = 32):
+    """A bundled pair as float images on [0, 1]."""
+    reference, matching, field = _pair(name, size)
+    return reference / 255.0, matching / 255.0, field
+
+
+def test_guard_rejects_the_spurious_scale_of_a_purely_elastic_pair():
+    reference, matching, _ = _gray("elastic")
+    # unguarded, the similarity fit explains part of the elastic field by a zoom
+    _, scale = prealign.angle_and_scale(prealign.estimate(reference, matching, "similarity"))
+    assert abs(scale - 1) > 0.015
+    for kind in ("similarity", "auto"):
+        guarded = prealign.guarded_estimate(reference, matching, kind)
+        assert guarded.kept in ("none", "translation", "rigid")
+        assert abs(prealign.angle_and_scale(guarded.matrix)[1] - 1) < 1e-9
+        assert guarded.rejected == (kind != "auto")
+
+
+@pytest.mark.parametrize("invert", [False, True], ids=["same", "inverted"])
+def test_guard_keeps_a_true_rotation_also_on_an_inverted_pair(invert):
+    reference, _, _ = _gray("photo_translation", 64)
+    truth = prealign.similarity_matrix(30.0, 1.0, (1.0, -2.0), reference.shape)
+    matching = _moved(reference, truth)
+    if invert:
+        matching = 1.0 - matching  # another contrast: edges kept, their sign flipped
+    guarded = prealign.guarded_estimate(reference, matching, "auto")
+    assert guarded.kept in ("rigid", "similarity")
+    angle, scale = prealign.angle_and_scale(guarded.matrix)
+    assert abs(angle - 30.0) <= 0.5 and abs(scale - 1) <= 0.01
+    assert not guarded.rejected
+    assert prealign.guarded_estimate(reference, matching, "rigid").kept == "rigid"
+
+
+def test_guard_settles_on_the_simplest_model_that_explains_a_translation():
+    reference, matching, _ = _gray("photo_translation")
+    guarded = prealign.guarded_estimate(reference, matching, "similarity")
+    # rigid and similarity add nothing to the shift: the translation is what is kept
+    assert guarded.kept == "translation" and guarded.rejected
+    np.testing.assert_allclose(guarded.matrix[:, 2], [1.5, -1.0], atol=0.1)
+
+
+def test_guard_dissimilarity_is_sign_invariant_and_falls_with_alignment():
+    reference, _, _ = _gray("photo_translation", 64)
+    truth = prealign.similarity_matrix(20.0, 1.0, (0, 0), reference.shape)
+    matching = _moved(reference, truth)
+    same = prealign.gradient_dissimilarities(reference, matching, [np.eye(2, 3), truth])
+    inverted = prealign.gradient_dissimilarities(reference, 1 - matching, [np.eye(2, 3), truth])
+    np.testing.assert_allclose(same, inverted, atol=1e-6)
+    assert same[1] < 0.6 * same[0]
+
+
+def test_guard_checks_its_kind():
+    image = np.zeros((32, 32))
+    with pytest.raises(ValueError, match="auto"):
+        prealign.guarded_estimate(image, image, "shear")
+    assert prealign.guarded_estimate(image, image, "none").kept == "none"
+
+
+def test_prealign_kept_and_the_warning_of_a_rejected_request(tmp_path):
+    import jacreg
+    from jacreg.errors import JacregWarning
+    from jacreg.run import run_experiment
+
+    reference, matching, _ = _gray("elastic")
+    fast = {"preprocess.blur.count": 4, "multiscale.step": 2, "stop.max_iterations": 30}
+    with pytest.warns(JacregWarning, match="prealign: similarity .* kept none"):
+        rejected = jacreg.register(reference, matching, {**fast, "prealign": "similarity"})
+    plain = jacreg.register(reference, matching, {**fast, "prealign": "none"})
+    assert rejected.metrics["prealign_kept"] == "none" == plain.metrics["prealign_kept"]
+    assert rejected.metrics["prealign_matrix"] == np.eye(2, 3).tolist()
+    np.testing.assert_array_equal(rejected.field, plain.field)  # kept none: the plain run
+    folder = SAMPLES / "prealign" / "32" / "phantom_rot30_scale095"
+    config = tmp_path / "c.yaml"
+    config.write_text(f"reference: {folder / 'reference.png'}\nmatching: {folder / 'matching.png'}"
+                      "\nprealign: auto\npreprocess: {blur: {count: 4}}\n"
+                      "multiscale: {step: 2}\nstop: {max_iterations: 30}\n"
+                      "output: {pictures: none}\n")
+    out, _ = run_experiment(config, tmp_path / "out", progress=False)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["prealign_kept"] == "similarity"
+    angle, scale = prealign.angle_and_scale(np.asarray(metrics["prealign_matrix"]))
+    assert abs(angle - 30) < 1.5 and abs(scale - 0.95) < 0.02
+
+
+def test_explicit_prealign_none_never_runs_ecc(monkeypatch):
+    import jacreg
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("ECC ran although prealign is none")
+
+    monkeypatch.setattr(prealign.cv2, "findTransformECC", refuse)
+    reference, matching, _ = _gray("elastic")
+    result = jacreg.register(reference, matching, {"prealign": "none", "preprocess.blur.count": 4,
+                                                   "stop.max_iterations": 10})
+    assert result.metrics["prealign_kept"] == "none"
+    with pytest.raises(AssertionError, match="ECC ran"):  # the patch does bite when asked
+        jacreg.register(reference, matching, {"prealign": "rigid", "preprocess.blur.count": 4,
+                                              "stop.max_iterations": 10})

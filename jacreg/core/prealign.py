@@ -55,10 +55,26 @@ technique for translation, rotation, and scale-invariant image registration", IE
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
+from .metrics import mutual_information
+
 KINDS = ("none", "translation", "rigid", "similarity", "affine")
+#: What :func:`guarded_estimate` accepts: a kind, or ``auto`` (the best guarded of
+#: similarity, rigid and translation, without a warning when it settles lower).
+CHOICES = KINDS + ("auto",)
+#: The models a request falls back through, most general first (``none`` is the last resort).
+FALLBACKS = {
+    "affine": ("affine", "similarity", "rigid", "translation"),
+    "similarity": ("similarity", "rigid", "translation"),
+    "auto": ("similarity", "rigid", "translation"),
+    "rigid": ("rigid", "translation"),
+    "translation": ("translation",),
+    "none": (),
+}
 METHODS = ("multistart", "phase+ecc", "ecc", "phase")
 FEATURES = ("gradient", "intensity")
 _ECC_MOTION = {
@@ -75,6 +91,102 @@ PHASE_SIDE = 256
 START_STEP = 30
 #: Angle samples of the log-polar spectra (over 360 degrees).
 POLAR_ANGLES = 360
+#: Gradient regularisation of the guard's NGF, relative to the mean gradient norm.
+GUARD_EPS = 0.2
+#: A model is kept when it lowers the guard's NGF dissimilarity of the identity by this
+#: fraction (see :func:`guarded_estimate`; on the bundled pairs the spurious fits of the
+#: elastic pairs lower it by at most 3.5 %, a true 5-degree rotation by 5-6 %) ...
+GUARD_MARGIN = 0.045
+#: ... and that of the next simpler model's estimate by this one (a rotation over a shift:
+#: 4-5 % at 5 degrees; a similarity over a rigid fit: at least 8 % for a true scale of
+#: 5-10 %, at most 2.4 % for the spurious ones).
+GUARD_STEP_MARGIN = 0.02
+#: Histogram bins per image of the guard's mutual information (at <= 63 px: 16 keeps the
+#: joint histogram populated).
+GUARD_BINS = 16
+
+
+@dataclass(frozen=True)
+class Guarded:
+    """What :func:`guarded_estimate` kept.
+
+    Attributes
+    ----------
+    matrix : ndarray, shape (2, 3)
+        The kept transform (the identity when nothing passed).
+    kept : str
+        Its model: one of :data:`KINDS` (``"none"`` when nothing passed).
+    requested : str
+        The kind asked for, one of :data:`CHOICES`.
+    """
+
+    matrix: np.ndarray
+    kept: str
+    requested: str
+
+    @property
+    def rejected(self) -> bool:
+        """True when an explicit request (not ``auto`` or ``none``) was not kept."""
+        return self.requested not in ("auto", "none") and self.kept != self.requested
+
+
+def guarded_estimate(reference: np.ndarray, matching: np.ndarray, kind: str = "auto", *,
+                     margin: float = GUARD_MARGIN, step_margin: float = GUARD_STEP_MARGIN,
+                     **options) -> Guarded:
+    """:func:`estimate`, kept only where it makes the pair measurably more alike.
+
+    The models of ``FALLBACKS[kind]`` are estimated and tried most general first; the
+    first one kept is the first that *passes* both against the identity and against
+    the estimate of the next simpler model. ``B`` passes against ``A`` when, on the
+    coarsest pyramid level (the one the estimate's start is chosen on) and the pixels
+    both cover, it lowers the NGF dissimilarity (:func:`gradient_dissimilarities`) by
+    at least ``margin`` (against the identity) or ``step_margin`` (against the simpler
+    model), relative, and does not lower the mutual information of the intensities.
+    Both are modality-independent; NGF judges the edges, and mutual information vetoes
+    a fit that NGF alone likes on a non-monotone contrast. When no model passes, the
+    identity is kept.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W)
+    kind : {'none', 'translation', 'rigid', 'similarity', 'affine', 'auto'}
+    margin, step_margin : float
+        Relative decrease of the NGF dissimilarity a model must bring over the identity
+        and over the next simpler model.
+    **options
+        Passed to :func:`estimate` (``method``, ``on``, ...).
+
+    Returns
+    -------
+    Guarded
+    """
+    if kind not in CHOICES:
+        raise ValueError(f"kind={kind!r} is not one of {', '.join(CHOICES)}")
+    chain = FALLBACKS[kind]
+    levels = pyramid(_features(reference, "intensity"), _features(matching, "intensity"))
+    matrices = {model: estimate(reference, matching, model, **options) for model in chain}
+    for index, model in enumerate(chain):
+        simpler = chain[index + 1] if index + 1 < len(chain) else None
+        against = [(identity(), margin)] + ([(matrices[simpler], step_margin)] if simpler else [])
+        if all(_passes(levels, base, matrices[model], needed) for base, needed in against):
+            return Guarded(matrices[model], model, kind)
+    return Guarded(identity(), "none", kind)
+
+
+def _passes(levels: list[tuple[np.ndarray, np.ndarray]], base: np.ndarray,
+            candidate: np.ndarray, margin: float) -> bool:
+    """Whether ``candidate`` beats ``base`` on the coarsest level (see :func:`guarded_estimate`)."""
+    level = len(levels) - 1
+    ref, mat = levels[level]
+    scaled = [_to_level(base, level), _to_level(candidate, level)]
+    common = _covered(scaled[0], ref.shape) & _covered(scaled[1], ref.shape)
+    if common.sum() < 16:
+        return False
+    base_d, candidate_d = _dissimilarities(ref, mat, scaled, common)
+    base_mi, candidate_mi = (
+        mutual_information(ref[common], np.clip(resample(mat, m), 0, 1)[common], GUARD_BINS)
+        for m in scaled)
+    return candidate_d <= (1 - margin) * base_d and candidate_mi >= base_mi
 
 
 def identity() -> np.ndarray:
@@ -236,6 +348,68 @@ def similarity_matrix(angle_deg: float, scale: float, shift: tuple[float, float]
                                [np.sin(theta), np.cos(theta)]])
     centre = np.array([(shape[1] - 1) / 2, (shape[0] - 1) / 2])
     return np.column_stack([linear, centre - linear @ centre + np.asarray(shift, float)])
+
+
+def gradient_dissimilarities(reference: np.ndarray, matching: np.ndarray,
+                              matrices: list[np.ndarray], *, level: int | None = None
+                              ) -> list[float]:
+    """``1 - NGF`` of the pair resampled by each matrix, on the pixels all of them cover.
+
+    NGF is the mean over those pixels of the squared cosine of the angle between the
+    gradients of ``R`` and of ``M(A x)``, each regularised by ``GUARD_EPS`` x its mean
+    gradient norm (Haber and Modersitzki 2006): parallel and antiparallel edges count
+    alike, so an inverted or otherwise remapped contrast scores as the original does.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W)
+    matrices : list of ndarray, shape (2, 3)
+        Full-size matrices, as :func:`estimate` returns them.
+    level : int, optional
+        Pyramid level (:func:`pyramid`) to compare on; the coarsest by default, the one
+        the estimate's start is chosen on.
+
+    Returns
+    -------
+    list of float
+        One dissimilarity in [0, 1] per matrix, lower is more alike.
+    """
+    levels = pyramid(_features(reference, "intensity"), _features(matching, "intensity"))
+    level = len(levels) - 1 if level is None else min(level, len(levels) - 1)
+    ref, mat = levels[level]
+    scaled = [_to_level(np.asarray(m, dtype=np.float64), level) for m in matrices]
+    common = np.logical_and.reduce([_covered(m, ref.shape) for m in scaled])
+    if common.sum() < 16:
+        return [1.0] * len(matrices)
+    return _dissimilarities(ref, mat, scaled, common)
+
+
+def _dissimilarities(ref: np.ndarray, mat: np.ndarray, matrices: list[np.ndarray],
+                     common: np.ndarray) -> list[float]:
+    """``1 - NGF`` of ``ref`` and ``mat`` resampled by each (level) matrix, over ``common``."""
+    ref_gradient = _unit_gradient(ref, common)
+    return [1.0 - float(((ref_gradient * _unit_gradient(resample(mat, m), common)).sum(axis=-1)
+                         ** 2)[common].mean()) for m in matrices]
+
+
+def _covered(matrix: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Reference pixels whose 3x3 neighbourhood maps inside the matching image."""
+    h, w = shape
+    inside = cv2.warpAffine(np.ones((h, w), np.float32), matrix, (w, h),
+                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0) >= 1.0 - 1e-6
+    # Sobel on a replicated border sees a false edge-free strip: keep a pixel away from it
+    return cv2.erode(inside.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+
+def _unit_gradient(image: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """``g / sqrt(|g|^2 + eps^2)``, ``(H, W, 2)``, ``eps = GUARD_EPS`` x mean ``|g|`` inside."""
+    smooth = cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0)
+    gradient = np.stack([cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3),
+                         cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3)], axis=-1)
+    norm = np.linalg.norm(gradient, axis=-1)
+    eps = GUARD_EPS * float(norm[inside].mean()) + 1e-12  # + tiny: a flat image scores 0
+    return gradient / np.sqrt(norm**2 + eps**2)[..., None]
 
 
 def angle_and_scale(matrix: np.ndarray) -> tuple[float, float]:

@@ -108,13 +108,30 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
                 callback: Callback | None) -> Registration:
     """:func:`register` after a global pre-alignment ``A`` (``config.prealign``).
 
+    ``A`` is what the guard kept (:func:`jacreg.core.prealign.guarded_estimate`, a
+    :class:`~jacreg.errors.JacregWarning` when an explicit request was not kept); when
+    it kept nothing, this is the plain run with ``prealign_kept: none``.
+
     The method registers ``reference`` with the matching image resampled by ``A``
     (``M(A x)``), so its mesh and ``warped`` are those of the pre-aligned pair; the
     field becomes that of the composed map ``x -> A(x + u(x))``, and the metrics are
     recomputed against the original matching image (``ncc_before`` is the unaligned pair's).
     """
     started = time.perf_counter()
-    matrix = prealign.estimate(reference, matching, config.prealign)
+    guarded = prealign.guarded_estimate(reference, matching, config.prealign)
+    if guarded.rejected:
+        warnings.warn(JacregWarning(
+            f"prealign: {config.prealign} did not make the pair more alike than "
+            f"{'not moving' if guarded.kept == 'none' else 'a simpler model'}; "
+            f"kept {guarded.kept} (metrics.json prealign_kept)"), stacklevel=3)
+    if guarded.kept == "none":  # nothing to compose: the plain run, with what was kept
+        result = register(reference, matching, config.model_copy(update={"prealign": "none"}),
+                          ground_truth=ground_truth, progress=progress, callback=callback)
+        result.config = config
+        result.prealign_kept = "none"
+        result.metrics.update(prealign_kept="none", wall_time_s=time.perf_counter() - started)
+        return result
+    matrix = guarded.matrix
     elastic = config.model_copy(update={"prealign": "none"})
     with warnings.catch_warnings():  # judged once below, against the unaligned pair
         warnings.simplefilter("ignore", JacregWarning)
@@ -123,6 +140,7 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     result.config = config
     result.matching = matching
     result.prealign_matrix = matrix
+    result.prealign_kept = guarded.kept
     result.rendering.field = prealign.compose(matrix, result.rendering.field).astype(np.float32)
     metrics = result.metrics
     result.metrics = compute_metrics(
