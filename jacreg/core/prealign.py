@@ -55,6 +55,7 @@ technique for translation, rotation, and scale-invariant image registration", IE
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -164,12 +165,20 @@ def guarded_estimate(reference: np.ndarray, matching: np.ndarray, kind: str = "a
         raise ValueError(f"kind={kind!r} is not one of {', '.join(CHOICES)}")
     chain = FALLBACKS[kind]
     levels = pyramid(_features(reference, "intensity"), _features(matching, "intensity"))
-    matrices = {model: estimate(reference, matching, model, **options) for model in chain}
+    matrices: dict[str, np.ndarray] = {}
+
+    def fitted(model: str) -> np.ndarray:  # each model estimated once, and only when needed
+        if model not in matrices:
+            matrices[model] = estimate(reference, matching, model, **options)
+        return matrices[model]
+
     for index, model in enumerate(chain):
-        simpler = chain[index + 1] if index + 1 < len(chain) else None
-        against = [(identity(), margin)] + ([(matrices[simpler], step_margin)] if simpler else [])
-        if all(_passes(levels, base, matrices[model], needed) for base, needed in against):
-            return Guarded(matrices[model], model, kind)
+        against = [(identity, margin)]
+        if index + 1 < len(chain):
+            against.append((functools.partial(fitted, chain[index + 1]), step_margin))
+        # the identity first: a model that does not beat it needs no simpler estimate
+        if all(_passes(levels, base(), fitted(model), needed) for base, needed in against):
+            return Guarded(fitted(model), model, kind)
     return Guarded(identity(), "none", kind)
 
 
