@@ -1,9 +1,10 @@
 """EPE of the defaults with and without pre-alignment on the large-rotation samples.
 
 Run from the repository root: ``.venv/bin/python docs/prealign_epe.py [SIZE ...]`` (default
-32 64). Until the ``prealign:`` config key is wired into the driver, this does by hand what the
-driver will do: estimate ``A``, register the reference to ``resample(matching, A)`` with the
-defaults, and compose the field (:func:`jacreg.core.prealign.compose`). Prints a Markdown table of
+32 64). This does by hand what ``prealign: similarity`` does without its guard: estimate ``A``,
+register the reference to ``resample(matching, A)`` with the defaults (``prealign: none``, the
+default ``auto`` would pre-align again), and compose the field
+(:func:`jacreg.core.prealign.compose`). Prints a Markdown table of
 the mean end-point error (px, interior: a 10 % border left out) and its ratio to the identity's.
 """
 
@@ -20,6 +21,8 @@ from jacreg.core import prealign
 from jacreg.io import read_image
 
 SAMPLES = Path(__file__).resolve().parents[1] / "samples" / "prealign"
+#: The defaults without their pre-alignment: the elastic stage alone.
+NO_PREALIGN = {"prealign": "none"}
 PAIRS = ("phantom_rot30_scale095", "phantom_rot45_scale110", "photo_rot25_scale090",
          "photo_rot40_scale105")
 
@@ -44,10 +47,10 @@ def main(sizes: list[int]) -> None:
             identity = interior_epe(np.zeros_like(truth), truth)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # "less similar than not moving" and the like
-                plain = jacreg.register(reference, matching, progress=False).field
+                plain = jacreg.register(reference, matching, NO_PREALIGN, progress=False).field
                 matrix = prealign.estimate(reference, matching, "similarity")
                 elastic = jacreg.register(reference, prealign.resample(matching, matrix),
-                                          progress=False).field
+                                          NO_PREALIGN, progress=False).field
             alone = interior_epe(prealign.affine_field(matrix, reference.shape), truth)
             both = interior_epe(prealign.compose(matrix, elastic), truth)
             without = interior_epe(plain, truth)

@@ -189,9 +189,11 @@ class RunConfig(_Section):
     mode: Mode = Field("global", description="global, local-rigid or local-non-rigid.")
     method: Method = Field("jacobian", description="jacobian or a baseline.")
     prealign: Prealign = Field(
-        "none",
+        "auto",
         description="Global transform estimated first (none, translation, rigid, similarity, "
-        "affine); the registration starts from it and every output is of the composed map.",
+        "affine, or auto: the best of similarity, rigid and translation that the guard keeps); "
+        "kept only when it makes the pair more alike, the registration starts from it and "
+        "every output is of the composed map.",
     )
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
     multiscale: MultiscaleConfig = Field(default_factory=MultiscaleConfig)

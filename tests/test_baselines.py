@@ -61,7 +61,9 @@ def test_baseline_recovers_a_translation(method, shifted_pair):
 def test_register_returns_a_complete_result(method, shifted_pair):
     needs(method)
     reference, matching, truth = shifted_pair
-    result = jacreg.register(reference, matching, {"method": method}, ground_truth=truth)
+    # prealign none: the method's own result (its mesh in the matching frame), not composed
+    result = jacreg.register(reference, matching, {"method": method, "prealign": "none"},
+                             ground_truth=truth)
     assert result.field.dtype == np.float32 and result.field.shape == (64, 64, 2)
     assert result.rendering.covered.all()
     assert result.decomposition_first is None

@@ -180,7 +180,7 @@ def test_prealign_key_registers_a_large_rotation_and_every_output_is_of_the_comp
 
     reference, matching, truth = _pair("phantom_rot30_scale095", 32)
     fast = {"preprocess.blur.count": 8, "multiscale.step": 4}
-    plain = jacreg.register(reference, matching, fast, ground_truth=truth)
+    plain = jacreg.register(reference, matching, {**fast, "prealign": "none"}, ground_truth=truth)
     aligned = jacreg.register(reference, matching, {**fast, "prealign": "similarity"},
                               ground_truth=truth)
     assert aligned.metrics["epe_ratio"] < 0.25 * plain.metrics["epe_ratio"]

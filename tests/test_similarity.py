@@ -147,8 +147,9 @@ def test_inverted_translated_pair_recovers_the_translation(similarity):
 
     reference, matching, field = _sample(32, "photo_translation")
     inverted = 255 - matching
-    result = jacreg.register(reference, inverted, {**QUICK, "optimize.similarity": similarity},
-                             ground_truth=field)
+    # prealign none: the similarity term alone must find the shift (the guard keeps one)
+    result = jacreg.register(reference, inverted, {**QUICK, "optimize.similarity": similarity,
+                                                   "prealign": "none"}, ground_truth=field)
     inner = slice(8, 24)
     moved = (result.final - result.original)[inner, inner].reshape(-1, 2).mean(axis=0)
     # the nodes of the reference move by -u to where the content sits in the matching

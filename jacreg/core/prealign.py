@@ -40,6 +40,17 @@ Estimators (``method``)
     degrees, phase correlation the phantom pairs (the README's pre-alignment section
     has the table and the command that measures it).
 
+The guard (:func:`guarded_estimate`)
+------------------------------------
+An estimate is kept only when it makes the pair measurably more alike than the identity
+and than the next simpler model's estimate (NGF dissimilarity lower by a margin, mutual
+information not lower, both on the coarsest level); otherwise the next simpler model is
+tried (affine -> similarity -> rigid -> translation), and the identity is the last resort.
+``auto`` tries similarity, rigid and translation. Unguarded, a similarity fit explains part
+of a purely elastic field by a zoom of 2-3 % and a turn of 6 degrees, which leaves the
+elastic stage worse off than not moving (the README's pre-alignment section has the
+measurement).
+
 All work on ``on="gradient"`` (default; the gradient magnitude of the smoothed images,
 which an intensity inversion or another modality's contrast leaves comparable: on an
 inverted matching image the intensity variant fails, the gradient one does not) or
@@ -233,6 +244,17 @@ def estimate(reference: np.ndarray, matching: np.ndarray, kind: str = "similarit
     _check(reference, matching, kind, method, on)
     if kind == "none":
         return identity()
+    matrix = _estimate(reference, matching, kind, method, on, iterations, finest_side)
+    # OpenCV's ECC result varies in the last bits (seen: 1e-9) from one process to the
+    # next; a sweep or batch must give the same run in a pool worker as in the parent,
+    # so the estimate is kept on a grid far below any visible effect (and projected again,
+    # so that a rigid one stays exactly rigid)
+    rounded = np.column_stack([np.round(matrix[:, :2], 5), np.round(matrix[:, 2], 4)])
+    return project(rounded, kind, reference.shape)
+
+
+def _estimate(reference, matching, kind, method, on, iterations, finest_side) -> np.ndarray:
+    """:func:`estimate` after its checks."""
     levels = pyramid(_features(reference, on), _features(matching, on))
     starts = [identity()]
     if method in ("phase", "phase+ecc", "multistart"):

@@ -142,6 +142,9 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     result.prealign_matrix = matrix
     result.prealign_kept = guarded.kept
     result.rendering.field = prealign.compose(matrix, result.rendering.field).astype(np.float32)
+    if not result.warped_by_mesh:  # a baseline: resampled once along the composed field, as
+        # Registration.warp does, not twice (the pre-aligned image, then the elastic field)
+        result.rendering.warped = result.warp(matching).astype(result.rendering.warped.dtype)
     metrics = result.metrics
     result.metrics = compute_metrics(
         result,
