@@ -307,3 +307,22 @@ def test_explicit_prealign_none_never_runs_ecc(monkeypatch):
     with pytest.raises(AssertionError, match="ECC ran"):  # the patch does bite when asked
         jacreg.register(reference, matching, {"prealign": "rigid", "preprocess.blur.count": 4,
                                               "stop.max_iterations": 10})
+
+
+def test_the_cli_shows_a_rejected_request_as_one_warning_line(tmp_path):
+    from click.testing import CliRunner
+
+    from jacreg.cli import main
+
+    folder = SAMPLES / "32" / "elastic"
+    config = tmp_path / "c.yaml"
+    config.write_text(f"reference: {folder / 'reference.png'}\nmatching: {folder / 'matching.png'}"
+                      "\nprealign: similarity\npreprocess: {blur: {count: 4}}\n"
+                      "multiscale: {step: 2}\nstop: {max_iterations: 20}\n"
+                      "output: {pictures: none}\n")
+    result = CliRunner().invoke(main, ["run", str(config), "-o", str(tmp_path / "out"), "-q"])
+    assert result.exit_code == 0, result.output
+    assert result.stderr.splitlines() == [
+        "jacreg: warning: prealign: similarity did not make the pair more alike than not "
+        "moving; kept none (metrics.json prealign_kept)"]
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["prealign_kept"] == "none"
