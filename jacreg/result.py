@@ -98,6 +98,9 @@ class Registration:
         ``optimize.similarity: auto`` was decided; None for the baselines.
     intensity_mismatch : float, optional
         The figure ``auto`` decided on (:func:`jacreg.core.modality.intensity_mismatch`).
+    prealign_kept : str, optional
+        The pre-alignment model the guard kept (:func:`jacreg.core.prealign.guarded_estimate`):
+        ``"none"`` when nothing was kept or nothing was asked for.
     """
 
     config: RunConfig
@@ -125,6 +128,7 @@ class Registration:
     matching_mask: np.ndarray | None = None
     similarity_used: str | None = None
     intensity_mismatch: float | None = None
+    prealign_kept: str | None = None
 
     @property
     def warped(self) -> np.ndarray:
@@ -260,6 +264,7 @@ def compute_metrics(
         "cycles": [vars(c) for c in result.cycles],
         "prealign_matrix": (np.eye(2, 3) if result.prealign_matrix is None
                             else result.prealign_matrix).tolist(),
+        "prealign_kept": result.prealign_kept or "none",
         "wall_time_s": wall_time_s,
         "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
         "jacreg_version": __version__,

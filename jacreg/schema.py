@@ -15,7 +15,7 @@ ApplyTo = Literal["both", "reference", "matching", "none"]
 Mode = Literal["global", "local-rigid", "local-non-rigid"]
 Method = Literal["jacobian", "opencv-dis", "opencv-farneback", "simpleitk-demons",
                  "simpleitk-bspline"]
-Prealign = Literal["none", "translation", "rigid", "similarity", "affine"]
+Prealign = Literal["none", "translation", "rigid", "similarity", "affine", "auto"]
 
 #: The thesis's determinant threshold of 1 on a 0..255 scale, on the [0, 1] scale used here.
 THESIS_DAMPING = 1.0 / 255.0**2
@@ -210,9 +210,11 @@ class RunConfig(_Section):
     mode: Mode = Field("global", description="global, local-rigid or local-non-rigid.")
     method: Method = Field("jacobian", description="jacobian or a baseline.")
     prealign: Prealign = Field(
-        "none",
+        "auto",
         description="Global transform estimated first (none, translation, rigid, similarity, "
-        "affine); the registration starts from it and every output is of the composed map.",
+        "affine, or auto: the best of similarity, rigid and translation that the guard keeps); "
+        "kept only when it makes the pair more alike, the registration starts from it and "
+        "every output is of the composed map.",
     )
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
     multiscale: MultiscaleConfig = Field(default_factory=MultiscaleConfig)

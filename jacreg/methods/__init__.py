@@ -138,6 +138,10 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
                 matching_mask: np.ndarray | None = None) -> Registration:
     """:func:`register` after a global pre-alignment ``A`` (``config.prealign``).
 
+    ``A`` is what the guard kept (:func:`jacreg.core.prealign.guarded_estimate`, a
+    :class:`~jacreg.errors.JacregWarning` when an explicit request was not kept); when
+    it kept nothing, this is the plain run with ``prealign_kept: none``.
+
     The method registers ``reference`` with the matching image resampled by ``A``
     (``M(A x)``), so its mesh and ``warped`` are those of the pre-aligned pair; the
     field becomes that of the composed map ``x -> A(x + u(x))``, and the metrics are
@@ -150,8 +154,23 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     mask's edge); ``warped`` is made from the original matching image afterwards.
     """
     started = time.perf_counter()
-    matrix = prealign.estimate(fill_outside(reference, reference_mask),
-                               fill_outside(matching, matching_mask), config.prealign)
+    guarded = prealign.guarded_estimate(fill_outside(reference, reference_mask),
+                                        fill_outside(matching, matching_mask),
+                                        config.prealign)
+    if guarded.rejected:
+        warnings.warn(JacregWarning(
+            f"prealign: {config.prealign} did not make the pair more alike than "
+            f"{'not moving' if guarded.kept == 'none' else 'a simpler model'}; "
+            f"kept {guarded.kept} (metrics.json prealign_kept)"), stacklevel=3)
+    if guarded.kept == "none":  # nothing to compose: the plain run, with what was kept
+        result = register(reference, matching, config.model_copy(update={"prealign": "none"}),
+                          ground_truth=ground_truth, progress=progress, callback=callback,
+                          reference_mask=reference_mask, matching_mask=matching_mask)
+        result.config = config
+        result.prealign_kept = "none"
+        result.metrics.update(prealign_kept="none", wall_time_s=time.perf_counter() - started)
+        return result
+    matrix = guarded.matrix
     elastic = config.model_copy(update={"prealign": "none"})
     carried_mask = None
     if matching_mask is not None:
@@ -169,9 +188,13 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     result.matching = matching
     result.matching_mask = matching_mask
     result.prealign_matrix = matrix
+    result.prealign_kept = guarded.kept
     result.rendering.field = prealign.compose(matrix, result.rendering.field).astype(np.float32)
-    if matching_mask is not None:  # the elastic stage saw the filled image: warp the original
-        result.rendering.warped = result.warp(matching)
+    # the elastic stage saw the filled image (masks), or a baseline's warped would be
+    # resampled twice (the pre-aligned image, then the elastic field): warp the original
+    # once along the composed field, as Registration.warp does
+    if matching_mask is not None or not result.warped_by_mesh:
+        result.rendering.warped = result.warp(matching).astype(result.rendering.warped.dtype)
     metrics = result.metrics
     result.metrics = compute_metrics(
         result,
