@@ -141,8 +141,12 @@ def test_metrics_are_taken_inside_the_reference_mask():
 def test_a_masked_run_ignores_a_corrupted_outside():
     reference, matching, truth = _pair()
     junk_ref, junk_mat = _corrupted(reference, matching)
-    masked = _register(junk_ref, junk_mat, QUICK, reference_mask=DISK, matching_mask=DISK)
-    plain = _register(junk_ref, junk_mat, QUICK)
+    # the SSD term for both: similarity auto would switch it off for the unmasked run, whose
+    # stripes in opposite phases make the pair look like two contrasts (the masked run's
+    # auto judges the inside only, tested below)
+    config = {**QUICK, "optimize.similarity": "ssd"}
+    masked = _register(junk_ref, junk_mat, config, reference_mask=DISK, matching_mask=DISK)
+    plain = _register(junk_ref, junk_mat, config)
     pixels = DISK & interior_mask(DISK.shape)
 
     def epe(result):
@@ -330,3 +334,12 @@ def test_validate_checks_that_the_masks_exist(masked_config):
     result = CliRunner().invoke(main, ["validate", str(masked_config())])
     assert result.exit_code == 2
     assert "reference mask image not found" in result.output
+
+
+def test_similarity_auto_judges_the_inside_of_the_masks():
+    reference, matching, _ = _pair()
+    junk_ref, junk_mat = _corrupted(reference, matching)
+    masked = _register(junk_ref, junk_mat, QUICK, reference_mask=DISK, matching_mask=DISK)
+    plain = _register(junk_ref, junk_mat, QUICK)
+    assert masked.metrics["similarity_used"] == "ssd"  # one contrast inside
+    assert plain.metrics["similarity_used"] == "none"  # the opposite-phase stripes outside

@@ -60,13 +60,17 @@ def _smoothed(image: np.ndarray) -> np.ndarray:
     return cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), STATISTICS_SIGMA)
 
 
-def intensity_mismatch(reference: np.ndarray, matching: np.ndarray) -> float:
+def intensity_mismatch(reference: np.ndarray, matching: np.ndarray,
+                       reference_mask: np.ndarray | None = None,
+                       matching_mask: np.ndarray | None = None) -> float:
     """Mean ``|Q_R(q) - Q_M(q)|`` over the quantiles, divided by the reference's std.
 
     Parameters
     ----------
     reference, matching : ndarray, shape (H, W)
         The pair (any scale, the same for both).
+    reference_mask, matching_mask : ndarray of bool, shape (H, W), optional
+        Each image's inside pixels (the run's masks): the distributions are taken there.
 
     Returns
     -------
@@ -75,6 +79,8 @@ def intensity_mismatch(reference: np.ndarray, matching: np.ndarray) -> float:
         with a standard deviation of 1e-6.
     """
     ref, mat = _smoothed(reference), _smoothed(matching)
+    ref = ref if reference_mask is None else ref[reference_mask]
+    mat = mat if matching_mask is None else mat[matching_mask]
     distance = np.abs(np.quantile(ref, QUANTILES) - np.quantile(mat, QUANTILES)).mean()
     return float(distance / max(float(ref.std()), 1e-6))
 
@@ -86,9 +92,16 @@ def _ranks(values: np.ndarray) -> np.ndarray:
     return ranks
 
 
-def rank_correlation(reference: np.ndarray, matching: np.ndarray) -> float:
-    """Spearman correlation of the two blurred images (0 when either is flat)."""
-    ref, mat = _smoothed(reference).ravel(), _smoothed(matching).ravel()
+def rank_correlation(reference: np.ndarray, matching: np.ndarray,
+                     mask: np.ndarray | None = None) -> float:
+    """Spearman correlation of the two blurred images (0 when either is flat).
+
+    Over the pixels of ``mask`` (bool, shape (H, W)) only, when given.
+    """
+    ref, mat = _smoothed(reference), _smoothed(matching)
+    ref, mat = (ref.ravel(), mat.ravel()) if mask is None else (ref[mask], mat[mask])
+    if ref.size == 0:
+        return 0.0
     if np.ptp(ref) == 0 or np.ptp(mat) == 0:
         return 0.0
     stride = max(1, ref.size // RANK_PIXELS)
@@ -98,10 +111,23 @@ def rank_correlation(reference: np.ndarray, matching: np.ndarray) -> float:
     return float((ref * mat).sum() / np.sqrt((ref * ref).sum() * (mat * mat).sum()))
 
 
-def check_modality(reference: np.ndarray, matching: np.ndarray) -> ModalityCheck:
-    """The figures of :class:`ModalityCheck` for a pair (as it enters the elastic stage)."""
-    return ModalityCheck(intensity_mismatch(reference, matching),
-                         rank_correlation(reference, matching))
+def check_modality(reference: np.ndarray, matching: np.ndarray,
+                   reference_mask: np.ndarray | None = None,
+                   matching_mask: np.ndarray | None = None) -> ModalityCheck:
+    """The figures of :class:`ModalityCheck` for a pair (as it enters the elastic stage).
+
+    With masks, only inside pixels count: the distributions each inside its own mask,
+    the rank correlation over the pixels inside both (outside content, which a masked
+    run ignores, must not decide the intensity term).
+    """
+    both = None
+    if reference_mask is not None or matching_mask is not None:
+        both = np.ones(np.shape(reference), bool)
+        for mask in (reference_mask, matching_mask):
+            if mask is not None:
+                both &= mask
+    return ModalityCheck(intensity_mismatch(reference, matching, reference_mask, matching_mask),
+                         rank_correlation(reference, matching, both))
 
 
 #: ``optimize`` keys that ``similarity: auto`` sets on a pair of different contrasts: the

@@ -49,7 +49,8 @@ def register_jacobian(
     Registration
     """
     started = time.perf_counter()
-    chosen, check = resolve_similarity(reference, matching, config)
+    chosen, check = resolve_similarity(reference, matching, config, reference_mask,
+                                       matching_mask)
     outcome = run_schedule(reference, matching, chosen, callback=callback,
                            reference_mask=reference_mask, matching_mask=matching_mask)
     cycles = outcome.cycles
@@ -97,18 +98,21 @@ def register_jacobian(
     return result
 
 
-def resolve_similarity(reference: np.ndarray, matching: np.ndarray, config: RunConfig
+def resolve_similarity(reference: np.ndarray, matching: np.ndarray, config: RunConfig,
+                       reference_mask: np.ndarray | None = None,
+                       matching_mask: np.ndarray | None = None
                        ) -> tuple[RunConfig, ModalityCheck | None]:
     """``config`` with ``optimize.similarity: auto`` decided for this pair.
 
     On a pair of one contrast (:class:`jacreg.core.modality.ModalityCheck`) auto is
     the SSD term with the configured weight; otherwise the intensity term is
     switched off and the objective set as :data:`jacreg.core.modality.INTENSITY_FREE`
-    says. Other values of ``similarity`` come back unchanged (check None).
+    says. Other values of ``similarity`` come back unchanged (check None). With masks
+    only the pixels inside them are judged.
     """
     if config.optimize.similarity != "auto":
         return config, None
-    check = check_modality(reference, matching)
+    check = check_modality(reference, matching, reference_mask, matching_mask)
     update: dict = {"similarity": "ssd"}
     if not check.same_contrast:
         update.update(INTENSITY_FREE)
