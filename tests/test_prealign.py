@@ -326,3 +326,23 @@ def test_the_cli_shows_a_rejected_request_as_one_warning_line(tmp_path):
         "jacreg: warning: prealign: similarity did not make the pair more alike than not "
         "moving; kept none (metrics.json prealign_kept)"]
     assert json.loads((tmp_path / "out" / "metrics.json").read_text())["prealign_kept"] == "none"
+
+
+def test_guard_rejects_a_fit_that_slides_the_image_away():
+    # the two-stain pair: ECC's rigid fit turns 29 degrees and shifts 82 px, leaving 0.46 of
+    # the reference covered; over that overlap the similarities improved by chance
+    reference, matching = _pair("histology_stains", 128)[:2]
+    fit = prealign.estimate(reference, matching, "rigid")
+    assert prealign._covered(fit, reference.shape).mean() < prealign.GUARD_MIN_COVERAGE
+    assert prealign.guarded_estimate(reference, matching, "rigid").kept == "none"
+
+
+@pytest.mark.parametrize(("name", "models"), [("elastic", "auto"), ("phantom_rot10", "auto"),
+                                              ("elastic_t2bias", "rigid"),
+                                              ("elastic_nonmonotone", "rigid")])
+def test_auto_tries_a_scale_only_on_a_pair_of_one_intensity_distribution(name, models):
+    from jacreg.methods import _prealign_models
+
+    reference, matching = _pair(name, 64)[:2]
+    assert _prealign_models(reference, matching, "auto", None, None) == models
+    assert _prealign_models(reference, matching, "similarity", None, None) == "similarity"

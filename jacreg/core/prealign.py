@@ -117,6 +117,13 @@ GUARD_STEP_MARGIN = 0.02
 #: joint histogram populated).
 GUARD_BINS = 16
 
+#: Share of the reference frame a kept transform must still cover with matching pixels. The
+#: guard compares similarities over the pixels both cover; over a small overlap, left by a
+#: fit that slides the image half away, a chance match of a few edges passes (the two-stain
+#: histology pair: 29 degrees and 82 px at 128 px, 0.46 covered, EPE ratio 17.6). The true
+#: transforms of the bundled pairs (up to 45 degrees with a scale of 1.1) cover 0.63 or more.
+GUARD_MIN_COVERAGE = 0.55
+
 
 @dataclass(frozen=True)
 class Guarded:
@@ -199,7 +206,10 @@ def _passes(levels: list[tuple[np.ndarray, np.ndarray]], base: np.ndarray,
     level = len(levels) - 1
     ref, mat = levels[level]
     scaled = [_to_level(base, level), _to_level(candidate, level)]
-    common = _covered(scaled[0], ref.shape) & _covered(scaled[1], ref.shape)
+    covered = _covered(scaled[1], ref.shape)
+    if covered.mean() < GUARD_MIN_COVERAGE:
+        return False
+    common = _covered(scaled[0], ref.shape) & covered
     if common.sum() < 16:
         return False
     base_d, candidate_d = _dissimilarities(ref, mat, scaled, common)

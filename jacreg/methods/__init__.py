@@ -28,6 +28,7 @@ import numpy as np
 from ..config import RunConfig, resolve
 from ..core import prealign
 from ..core.masks import as_mask, fill_outside
+from ..core.modality import MISMATCH_LIMIT, intensity_mismatch
 from ..errors import ConfigError, ImageError, JacregWarning
 from ..io import check_field, check_mask, check_pair
 from ..result import Registration, compute_metrics
@@ -132,6 +133,23 @@ def _checked_mask(mask: np.ndarray | None, shape: tuple[int, int], which: str
     return as_mask(check_mask(mask, shape, f"{which}_mask", f"the {which} image"))
 
 
+def _prealign_models(reference: np.ndarray, matching: np.ndarray, kind: str,
+                     reference_mask: np.ndarray | None,
+                     matching_mask: np.ndarray | None) -> str:
+    """The models the guard tries for ``prealign: kind``.
+
+    ``auto`` tries a scale (``similarity``) only on a pair whose intensity
+    distributions agree (:func:`jacreg.core.modality.intensity_mismatch`, which does not
+    depend on the alignment), and stops at ``rigid`` otherwise: across contrasts (the
+    T2-like and non-monotone samples) ECC fits a spurious zoom of 8-14 % that the guard's
+    similarity measures prefer, and the registration then ends worse than not moving.
+    """
+    if kind != "auto":
+        return kind
+    mismatch = intensity_mismatch(reference, matching, reference_mask, matching_mask)
+    return "auto" if mismatch < MISMATCH_LIMIT else "rigid"
+
+
 def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, *,
                 ground_truth: np.ndarray | None, progress: bool,
                 callback: Callback | None, reference_mask: np.ndarray | None = None,
@@ -154,10 +172,10 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     mask's edge); ``warped`` is made from the original matching image afterwards.
     """
     started = time.perf_counter()
-    guarded = prealign.guarded_estimate(fill_outside(reference, reference_mask),
-                                        fill_outside(matching, matching_mask),
-                                        config.prealign)
-    if guarded.rejected:
+    filled = fill_outside(reference, reference_mask), fill_outside(matching, matching_mask)
+    guarded = prealign.guarded_estimate(*filled, _prealign_models(*filled, config.prealign,
+                                                                  reference_mask, matching_mask))
+    if guarded.rejected and config.prealign != "auto":
         warnings.warn(JacregWarning(
             f"prealign: {config.prealign} did not make the pair more alike than "
             f"{'not moving' if guarded.kept == 'none' else 'a simpler model'}; "
