@@ -28,6 +28,7 @@ from scipy import ndimage
 
 from .core.mesh import rasterize
 from .core.prealign import resample
+from .core.sampling import resample_along
 from .errors import ImageError, OutputExistsError, UsageError
 from .export import _read_nodes, write_complete
 
@@ -44,6 +45,9 @@ class RunMap:
     #: (2, 3) pre-alignment of the run (metrics.json ``prealign_matrix``): the mesh lives on
     #: the matching image resampled by it; ``None`` for a run without one
     prealign_matrix: np.ndarray | None = None
+    #: whether ``warped.png`` was made by the mesh (the Jacobian method); a baseline's was
+    #: resampled bilinearly along ``field``, and so are the images applied to its run
+    by_mesh: bool = True
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -54,16 +58,26 @@ class RunMap:
 def read_run_map(run_folder: str | Path) -> RunMap:
     """The mesh and the field of a run folder's ``nodes.npz``."""
     arrays = _read_nodes(run_folder, ("final", "field"))
+    metrics = _metrics(Path(run_folder))
     return RunMap(final=arrays["final"], field=arrays["field"],
-                  prealign_matrix=_prealign_matrix(Path(run_folder)))
+                  prealign_matrix=_prealign_matrix(metrics),
+                  by_mesh=metrics.get("method", "jacobian") == "jacobian")
 
 
-def _prealign_matrix(run_folder: Path) -> np.ndarray | None:
-    """``prealign_matrix`` of the run's metrics.json, ``None`` when absent or the identity."""
+def _metrics(run_folder: Path) -> dict:
+    """The run's metrics.json, ``{}`` when it cannot be read (a run of jacreg 0.1.0)."""
     try:
         metrics = json.loads((run_folder / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return metrics if isinstance(metrics, dict) else {}
+
+
+def _prealign_matrix(metrics: dict) -> np.ndarray | None:
+    """``prealign_matrix`` of the run's metrics, ``None`` when absent or the identity."""
+    try:
         matrix = np.asarray(metrics["prealign_matrix"], dtype=np.float64)
-    except (OSError, ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError):
         return None  # a run of jacreg 0.1.0, or no metrics: no pre-alignment
     if matrix.shape != (2, 3) or np.array_equal(matrix, np.eye(2, 3)):
         return None
@@ -92,11 +106,15 @@ def warp_image(run: RunMap, image: np.ndarray, *, labels: bool = False) -> np.nd
     if labels:
         return _nearest(run.field, image)
     planes = image[..., None] if image.ndim == 2 else image
-    if run.prealign_matrix is not None:  # the mesh lives on the pre-aligned image
-        planes = np.stack([resample(planes[..., c].astype(np.float64), run.prealign_matrix)
+    if not run.by_mesh:  # a baseline's run: bilinear along the (composed) field, as warped.png
+        warped = np.stack([resample_along(planes[..., c], run.field)
                            for c in range(planes.shape[2])], axis=-1)
-    warped = np.stack([rasterize(run.final, planes[..., c], run.shape)[0]
-                       for c in range(planes.shape[2])], axis=-1)  # a loop over channels only
+    else:
+        if run.prealign_matrix is not None:  # the mesh lives on the pre-aligned image
+            planes = np.stack([resample(planes[..., c].astype(np.float64), run.prealign_matrix)
+                               for c in range(planes.shape[2])], axis=-1)
+        warped = np.stack([rasterize(run.final, planes[..., c], run.shape)[0]
+                           for c in range(planes.shape[2])], axis=-1)  # a loop over channels
     if np.issubdtype(image.dtype, np.integer):
         info = np.iinfo(image.dtype)
         warped = np.clip(np.rint(warped), info.min, info.max)

@@ -26,6 +26,7 @@ from .core.metrics import (
 )
 from .core.modality import edge_alignment
 from .core.prealign import resample
+from .core.sampling import resample_along
 from .errors import JacregWarning
 
 if TYPE_CHECKING:  # types only: the config schema sits above this module
@@ -182,12 +183,7 @@ class Registration:
             if self.prealign_matrix is not None:  # the mesh lives on the pre-aligned image
                 plane = resample(plane, self.prealign_matrix)
             return rasterize(self.final, plane, plane.shape)[0]
-        h, w = plane.shape
-        grid_x = np.arange(w, dtype=np.float32)[None, :] + self.field[..., 0]
-        grid_y = np.arange(h, dtype=np.float32)[:, None] + self.field[..., 1]
-        interpolation = cv2.INTER_LINEAR if order == 1 else cv2.INTER_NEAREST
-        return cv2.remap(plane, grid_x.astype(np.float32), grid_y.astype(np.float32),
-                         interpolation=interpolation, borderMode=cv2.BORDER_REPLICATE)
+        return resample_along(plane, self.field, order)
 
 
 def _cast_like(values: np.ndarray, dtype: np.dtype) -> np.ndarray:

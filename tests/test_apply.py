@@ -46,6 +46,26 @@ def test_apply_to_the_matching_image_reproduces_warped_png(run_folder, tmp_path)
     assert (applied != warped).mean() < 0.01
 
 
+@pytest.mark.parametrize("method", ["opencv-dis", "simpleitk-demons"])
+def test_apply_reproduces_a_baselines_warped_png(method, tmp_path):
+    # a baseline's warped image is resampled along its field, not drawn by a mesh
+    if method.startswith("simpleitk"):
+        pytest.importorskip("SimpleITK")
+    paths = sample_paths("elastic", 64)
+    config = resolve({**FAST, "method": method, "reference": paths["reference"],
+                      "matching": paths["matching"], "output": {"pictures": "none"}})
+    folder, _ = run_experiment(config, tmp_path / "run", progress=False)
+    run = read_run_map(folder)
+    assert not run.by_mesh
+    applied = warp_image(run, _read(paths["matching"]))
+    warped = _read(str(folder / "warped.png"))
+    assert np.abs(applied.astype(int) - warped).max() <= 1
+
+
+def _read(path: str) -> np.ndarray:
+    return cv2.imread(path, cv2.IMREAD_UNCHANGED)
+
+
 def test_colour_16_bit_and_float_keep_type_and_channels(run_folder):
     run = read_run_map(run_folder)
     gray = _matching()

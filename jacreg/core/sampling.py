@@ -94,3 +94,17 @@ def row_bands(shape: tuple[int, int]) -> list[slice]:
     """Consecutive row slices of about :data:`BAND_NODES` nodes covering ``shape``."""
     rows = max(1, BAND_NODES // max(1, shape[1]))
     return [slice(start, min(start + rows, shape[0])) for start in range(0, shape[0], rows)]
+
+
+def resample_along(image: np.ndarray, field: np.ndarray, order: int = 1) -> np.ndarray:
+    """``image`` read at ``x + field(x)`` on its own pixel grid, border replicated (float64).
+
+    How the baselines make their warped image, and how a dense field carries any image
+    of the matching frame: bilinear (``order`` 1) or nearest neighbour (0).
+    """
+    h, w = field.shape[:2]
+    map_x = np.arange(w, dtype=np.float32)[None, :] + field[..., 0].astype(np.float32)
+    map_y = np.arange(h, dtype=np.float32)[:, None] + field[..., 1].astype(np.float32)
+    interpolation = cv2.INTER_LINEAR if order == 1 else cv2.INTER_NEAREST
+    return cv2.remap(np.asarray(image, dtype=np.float64), map_x, map_y,
+                     interpolation=interpolation, borderMode=cv2.BORDER_REPLICATE)

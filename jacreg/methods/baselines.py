@@ -69,7 +69,7 @@ from ..core.masks import fill_outside
 from ..core.mesh import Rendering, identity_positions
 from ..core.nullset import count_crossings, label_regions, sign_classes
 from ..core.objectives import determinant_map
-from ..core.sampling import image_gradient
+from ..core.sampling import image_gradient, resample_along
 from ..errors import MissingExtraError, RunError
 from ..io import to_uint8
 from ..result import CycleSummary, Registration, compute_metrics
@@ -262,10 +262,7 @@ SOLVERS: dict[str, Callable[[np.ndarray, np.ndarray], Flow]] = {
 
 def warp(matching: np.ndarray, field: np.ndarray) -> np.ndarray:
     """``matching`` resampled at ``x + field(x)`` (bilinear, border replicated)."""
-    grid = identity_positions(matching.shape)
-    maps = grid + field.astype(np.float32)
-    return cv2.remap(np.asarray(matching, dtype=np.float64), maps[..., 0], maps[..., 1],
-                     interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return resample_along(matching, field)
 
 
 def invert_field(field: np.ndarray, iterations: int = INVERSION_ITERATIONS) -> np.ndarray:
