@@ -181,9 +181,15 @@ def _splat(
     repeat/arange trick of :func:`jacreg.core.mesh.rasterize`, but per bin row
     (scanline) rather than per bounding box: each row's candidate columns are
     the span between the row's crossings with the triangle's edges, widened by
-    a hair, so that slivers cost no more than their area. The inside test is
-    then exact (barycentric, top-left rule on shared edges). ``hits[t]``
-    counts the bins triangle ``t`` covered. Triangles must be counter-clockwise.
+    a hair. Only the bins where a tie can occur are tested exactly
+    (barycentric, top-left rule on shared edges): the two end columns of every
+    span, and every column of a triangle's first and last bin row (where a
+    horizontal edge can pass through the bin centres). The columns strictly
+    between the ends of the other rows lie a bin inside the cross-section, so
+    they are added as runs into a per-row difference array (a start and an
+    end per run instead of one entry per bin: the CSP of a 256 px pair
+    covers millions of bins). ``hits[t]`` counts the bins triangle ``t``
+    covered. Triangles must be counter-clockwise.
     """
     tol = 1e-7
     r0 = np.clip(np.ceil(vs.min(axis=1) - 0.5 - tol), 0, bins).astype(np.int64)
@@ -198,8 +204,12 @@ def _splat(
     owned = (dv > 0) | ((dv == 0) & (du < 0))
     twice_area = np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0])
     span_u = np.ptp(us, axis=1)
-    # batches of whole triangles of about _CHUNK candidates (area plus two per row)
-    for batch in triangle_batches(keep, twice_area[keep] / 2 + 2 * rows[keep] + 1, _CHUNK):
+    # the interior runs: weight and coverage count per row, differenced along the row
+    run_weight = np.zeros(bins * (bins + 1))
+    run_count = np.zeros(bins * (bins + 1), dtype=np.int64)
+    # batches of whole triangles of about _CHUNK candidates: the two end rows (each at most
+    # the triangle's width) and two per other row, plus the per-row entries
+    for batch in triangle_batches(keep, 2 * span_u[keep] + 3 * rows[keep] + 4, _CHUNK):
         # one entry per (triangle, bin row): the columns between the edge crossings
         tri = np.repeat(batch, rows[batch])
         row = r0[tri] + _spans(rows[batch])
@@ -212,8 +222,15 @@ def _splat(
         c0 = np.clip(np.ceil(lo - 0.5 - margin), 0, bins).astype(np.int64)
         c1 = np.clip(np.floor(hi - 0.5 + margin), -1, bins - 1).astype(np.int64)
         cols = np.maximum(c1 - c0 + 1, 0)
-        tri, row = np.repeat(tri, cols), np.repeat(row, cols)
-        col = np.repeat(c0, cols) + _spans(cols)
+        ends = (row == r0[tri]) | (row == r1[tri])  # a triangle's first or last bin row
+        inner = np.where(ends, 0, np.maximum(cols - 2, 0))  # columns c0 + 1 .. c1 - 1
+        _add_runs(run_weight, run_count, row, c0 + 1, inner, weight[tri], bins)
+        hits += np.bincount(tri, weights=inner, minlength=hits.size).astype(np.int64)
+        # the bins tested exactly: all of an end row, else the span's first and last
+        tested = np.where(ends, cols, np.minimum(cols, 2))
+        step = np.where(ends, 1, np.maximum(cols - 1, 1))
+        tri, row = np.repeat(tri, tested), np.repeat(row, tested)
+        col = np.repeat(c0, tested) + _spans(tested) * np.repeat(step, tested)
         pu, pv = col + 0.5, row + 0.5
         inside = np.ones(tri.size, dtype=bool)
         for k in range(3):
@@ -224,6 +241,23 @@ def _splat(
         tri, flat = tri[inside], row[inside] * bins + col[inside]
         density += np.bincount(flat, weights=weight[tri], minlength=density.size)
         hits += np.bincount(tri, minlength=hits.size)
+    covered = np.cumsum(run_count.reshape(bins, bins + 1), axis=1)[:, :bins] > 0
+    runs = np.cumsum(run_weight.reshape(bins, bins + 1), axis=1)[:, :bins]
+    # where no run covers a bin its sum is exactly 0, not the rounding residue of + w - w
+    density += np.where(covered, runs, 0.0).ravel()
+
+
+def _add_runs(run_weight: np.ndarray, run_count: np.ndarray, row: np.ndarray,
+              start: np.ndarray, length: np.ndarray, weight: np.ndarray, bins: int) -> None:
+    """Difference-array entries of the runs ``row, start .. start + length - 1`` (in place)."""
+    some = length > 0
+    row, start, length, weight = row[some], start[some], length[some], weight[some]
+    first = row * (bins + 1) + start
+    size = run_weight.size
+    run_weight += np.bincount(first, weights=weight, minlength=size)
+    run_weight -= np.bincount(first + length, weights=weight, minlength=size)
+    run_count += np.bincount(first, minlength=size)
+    run_count -= np.bincount(first + length, minlength=size)
 
 
 def vertex_determinant(reference: np.ndarray, matching: np.ndarray) -> np.ndarray:
