@@ -274,3 +274,15 @@ def test_importing_jacreg_leaves_the_pyplot_backend_alone():
             "jacreg.sweep; print('matplotlib.pyplot' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_mesh_frames_reuse_one_figure_without_leftovers():
+    # the frames share one figure: the second frame must show only its own mesh and title
+    reference = np.linspace(0, 1, 32 * 32).reshape(32, 32)
+    yy, xx = np.mgrid[0:32, 0:32].astype(float)
+    still = np.stack([xx, yy], axis=-1)
+    moved = still + np.array([3.0, -2.0])
+    both = mesh.mesh_frames(reference, [("a", still), ("b", moved)])
+    alone = mesh.mesh_frames(reference, [("b", moved)])
+    np.testing.assert_array_equal(both[1], alone[0])
+    assert np.abs(both[0].astype(int) - both[1].astype(int)).sum() > 0

@@ -79,8 +79,12 @@ def plot_curves(path: Path, history: Sequence[dict]) -> None:
     """The optimized cost, SAD, MD and MAD per iteration, cycle boundaries and blurs marked."""
     total = np.array([row["total_iteration"] for row in history], dtype=np.float64)
     curves = [c for c in CURVES if any(row.get(c[0]) is not None for row in history)]
-    fig = new_figure((7.5, 1.9 * len(curves) + 0.8), layout="constrained")
+    height = 1.9 * len(curves) + 0.8
+    fig = new_figure((7.5, height))
     axes = fig.subplots(len(curves), 1, sharex=True, squeeze=False)[:, 0]
+    # fixed margins instead of constrained layout (which cost most of this picture's
+    # time); the tight bounding box of save_figure trims or extends them to the labels
+    fig.subplots_adjust(left=0.13, right=0.98, bottom=0.45 / height, hspace=0.2)
     for ax, (key, label, signed) in zip(axes, curves, strict=True):
         values = _clean([np.nan if row.get(key) is None else row[key] for row in history])
         ax.plot(total, values, lw=1)
@@ -110,6 +114,8 @@ def plot_curves(path: Path, history: Sequence[dict]) -> None:
         sizes = ", ".join(f"{f}x{f}" for f in sorted(set(factors) - {1}))
         title += (f"\nshaded: cycles on a downsampled mesh, a node per {sizes} px "
                   "(SAD sums over fewer nodes)")
+    # the title's lines above the top axes (the margin above holds one line)
+    fig.subplots_adjust(top=1 - (0.3 + 0.18 * (title.count("\n") + 1)) / height)
     fig.suptitle(title, fontsize=9)
     axes[-1].set_xlabel("iteration (all cycles)")
     save_figure(fig, path)

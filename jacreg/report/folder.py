@@ -11,6 +11,7 @@ import csv
 import logging
 import os
 import warnings
+import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -47,7 +48,7 @@ def write_nodes(path: Path, result: Registration) -> None:
     labels = [label_regions(classes)[0] for classes in result.cycle_classes]
     crossings = result.cycle_crossings
     owners = [np.full(len(points), index, dtype=np.int32) for index, points in enumerate(crossings)]
-    np.savez_compressed(
+    _savez_fast(
         path,
         original=result.original.astype(np.float32),
         final=result.final.astype(np.float32),
@@ -59,6 +60,19 @@ def write_nodes(path: Path, result: Registration) -> None:
         crossings=np.concatenate(crossings).astype(np.float32) if crossings else np.zeros((0, 2)),
         crossings_cycle=np.concatenate(owners) if owners else np.zeros(0, np.int32),
     )
+
+
+def _savez_fast(path: Path, **arrays: np.ndarray) -> None:
+    """:func:`numpy.savez_compressed` at zlib level 1 instead of 6.
+
+    The same ``.npz`` for :func:`numpy.load`; level 6 spent half a second on
+    the float positions of a 256 px run (which barely compress) for a few
+    per cent of size.
+    """
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as npz:
+        for name, array in arrays.items():
+            with npz.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
 
 
 #: The pictures of ``output.pictures: basic`` (besides the data PNGs).

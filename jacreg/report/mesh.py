@@ -216,18 +216,25 @@ def snapshot_frames(snapshots: Sequence[tuple[int, np.ndarray]],
 
 def mesh_frames(reference: np.ndarray, frames: Sequence[tuple[str, np.ndarray]],
                 scale: int = 4) -> list[np.ndarray]:
-    """RGB frames (uint8) of the mesh over the reference, one per titled snapshot."""
+    """RGB frames (uint8) of the mesh over the reference, one per titled snapshot.
+
+    One figure is drawn for all frames: only the mesh and the title change
+    between them (a new figure per frame cost ten times the drawing).
+    """
     background = display_image(reference)
+    fig = new_figure((3, 3), dpi=80 * scale // 4)
+    ax = fig.add_subplot()
+    ax.imshow(background, cmap="gray", vmin=0, vmax=1, interpolation="nearest",
+              extent=image_extent(reference.shape))
+    image_axes(ax, reference.shape)
+    ax.axis("off")
+    stride = grid_lines_every(reference.shape, 24)
     rendered = []
     for title, positions in frames:
-        fig = new_figure((3, 3), dpi=80 * scale // 4)
-        ax = fig.add_subplot()
-        ax.imshow(background, cmap="gray", vmin=0, vmax=1, interpolation="nearest",
-                  extent=image_extent(reference.shape))
-        draw_mesh(ax, positions, grid_lines_every(reference.shape, 24))
-        image_axes(ax, reference.shape)
+        for collection in list(ax.collections):  # the previous frame's mesh
+            collection.remove()
+        draw_mesh(ax, positions, stride)
         ax.set_title(title, fontsize=7)
-        ax.axis("off")
         fig.canvas.draw()
         rendered.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     return rendered
