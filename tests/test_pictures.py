@@ -87,9 +87,46 @@ def test_display_scale_enlarges_small_and_bounds_large_images():
 def test_mesh_lines_are_subsampled_but_keep_their_ends():
     positions = identity_positions((2000, 3000))
     rows, cols = mesh.mesh_lines(positions, stride=100, points=512)
-    assert rows.shape[0] == 20 and cols.shape[0] == 30
+    # every 100th line and the border (row 1999, column 2999)
+    assert rows.shape[0] == 21 and cols.shape[0] == 31
     assert rows.shape[1] <= 520 and cols.shape[1] <= 520
     assert rows[0, -1, 0] == 2999 and cols[0, -1, 1] == 1999
+    assert np.all(rows[-1, :, 1] == 1999) and np.all(cols[-1, :, 0] == 2999)
+
+
+def _drawn_lines(positions, reference_shape):
+    """The polylines plot_grid's mesh puts on an axes, and the picture's title."""
+    fig = images.new_figure((5, 5))
+    ax = fig.add_subplot()
+    mesh.draw_mesh(ax, positions, mesh.grid_lines_every(reference_shape))
+    return [segment for collection in ax.collections for segment in collection.get_segments()]
+
+
+def test_a_large_mesh_picture_draws_at_most_49_lines_a_side_and_its_border():
+    h, w = 1000, 700
+    positions = identity_positions((h, w)) + 0.25  # off the integer grid: no accidental ties
+    lines = _drawn_lines(positions, (h, w))
+    horizontal = [s for s in lines if np.ptp(s[:, 1]) == 0]
+    vertical = [s for s in lines if np.ptp(s[:, 0]) == 0]
+    assert len(horizontal) + len(vertical) == len(lines)
+    assert len(horizontal) <= 49 and len(vertical) <= 49
+    assert len(horizontal) >= 40  # and not too few: about 48 over the longer side
+    # the outer border: first and last row, first and last column, each from end to end
+    ys = sorted(s[0, 1] for s in horizontal)
+    xs = sorted(s[0, 0] for s in vertical)
+    assert ys[0] == 0.25 and ys[-1] == h - 1 + 0.25
+    assert xs[0] == 0.25 and xs[-1] == w - 1 + 0.25
+    assert all(s[0, 0] == 0.25 and s[-1, 0] == w - 1 + 0.25 for s in horizontal)
+
+
+def test_a_subsampled_grid_picture_says_so_in_its_title(tmp_path, monkeypatch):
+    titles = []
+    monkeypatch.setattr(mesh, "save_figure", lambda fig, path: titles.append(
+        fig.axes[0].get_title()))
+    mesh.plot_grid(tmp_path / "small.png", np.zeros((32, 32)), identity_positions((32, 32)))
+    mesh.plot_grid(tmp_path / "large.png", np.zeros((300, 200)), identity_positions((300, 200)))
+    assert "drawn" not in titles[0]
+    assert "one mesh line in 7 drawn" in titles[1] and "200 x 300" in titles[1]
 
 
 def test_node_raster_tiles_an_undeformed_enlarged_mesh():

@@ -24,22 +24,34 @@ from .images import (
 
 
 def grid_lines_every(shape: tuple[int, int], target: int = 48) -> int:
-    """Stride between drawn mesh lines so that about ``target`` lines show per side."""
+    """Stride between drawn mesh lines so that about ``target`` lines show per side.
+
+    With the border line that :func:`mesh_lines` always adds, a side shows at
+    most ``target + 1`` lines.
+    """
     return max(1, int(np.ceil(max(shape) / target)))
+
+
+def line_indices(count: int, stride: int) -> np.ndarray:
+    """Every ``stride``-th of ``count`` mesh lines, and the last one (the mesh's border)."""
+    return np.unique(np.append(np.arange(0, count, max(1, stride)), count - 1))
 
 
 def mesh_lines(positions: np.ndarray, stride: int,
                points: int = LINE_POINTS) -> tuple[np.ndarray, np.ndarray]:
     """Every ``stride``-th row and column of the mesh as polylines ``(lines, n, 2)``.
 
-    Each line keeps at most about ``points`` of its nodes (every k-th, the last
-    one always), so the drawing costs the same for any mesh size.
+    The last row and column are always among them, so a subsampled mesh still
+    shows its whole outer border. Each line keeps at most about ``points`` of
+    its nodes (every k-th, the last one always), so the drawing costs the same
+    for any mesh size.
     """
     h, w = positions.shape[:2]
-    along_rows = np.unique(np.append(np.arange(0, w, max(1, int(np.ceil(w / points)))), w - 1))
-    along_cols = np.unique(np.append(np.arange(0, h, max(1, int(np.ceil(h / points)))), h - 1))
-    rows = np.asarray(positions[::stride][:, along_rows], dtype=np.float64)
-    cols = np.asarray(positions[along_cols][:, ::stride], dtype=np.float64).transpose(1, 0, 2)
+    along_rows = line_indices(w, int(np.ceil(w / points)))
+    along_cols = line_indices(h, int(np.ceil(h / points)))
+    rows = np.asarray(positions[line_indices(h, stride)][:, along_rows], dtype=np.float64)
+    cols = np.asarray(positions[along_cols][:, line_indices(w, stride)],
+                      dtype=np.float64).transpose(1, 0, 2)
     return rows, cols
 
 
@@ -56,11 +68,19 @@ def draw_mesh(ax, positions: np.ndarray, stride: int, **style) -> None:
 
 def plot_grid(path: Path, reference: np.ndarray, positions: np.ndarray,
               title: str = "deformed mesh over the reference") -> None:
-    """The deformed mesh drawn over the reference image."""
+    """The deformed mesh drawn over the reference image.
+
+    A mesh of more than 48 nodes a side is drawn every k-th line (and its
+    border), at most 49 lines a side; the title then says so.
+    """
     fig = new_figure((5, 5))
     ax = fig.add_subplot()
     show_image(ax, reference, reference.shape)
-    draw_mesh(ax, positions, grid_lines_every(reference.shape))
+    stride = grid_lines_every(reference.shape)
+    draw_mesh(ax, positions, stride)
+    if stride > 1:
+        title += (f"\n(one mesh line in {stride} drawn, and the border; "
+                  f"mesh {positions.shape[1]} x {positions.shape[0]})")
     ax.set_title(title)
     ax.axis("off")
     save_figure(fig, path)
