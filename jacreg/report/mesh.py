@@ -275,7 +275,8 @@ def write_snapshots(folder: Path, reference: np.ndarray,
     for i, frame in enumerate(images):
         r, c = divmod(i, per_row)
         strip[r * h : (r + 1) * h, c * w : (c + 1) * w] = frame
-    Image.fromarray(strip).save(folder / "snapshots.png")
+    # zlib level 1: the strip of many frames spent more time compressing than drawing
+    Image.fromarray(strip).save(folder / "snapshots.png", compress_level=1)
     gif = [Image.fromarray(f) for f in images]
     gif[0].save(folder / "snapshots.gif", save_all=True, append_images=gif[1:],
                 duration=150, loop=0)
