@@ -24,22 +24,34 @@ from .images import (
 
 
 def grid_lines_every(shape: tuple[int, int], target: int = 48) -> int:
-    """Stride between drawn mesh lines so that about ``target`` lines show per side."""
+    """Stride between drawn mesh lines so that about ``target`` lines show per side.
+
+    With the border line that :func:`mesh_lines` always adds, a side shows at
+    most ``target + 1`` lines.
+    """
     return max(1, int(np.ceil(max(shape) / target)))
+
+
+def line_indices(count: int, stride: int) -> np.ndarray:
+    """Every ``stride``-th of ``count`` mesh lines, and the last one (the mesh's border)."""
+    return np.unique(np.append(np.arange(0, count, max(1, stride)), count - 1))
 
 
 def mesh_lines(positions: np.ndarray, stride: int,
                points: int = LINE_POINTS) -> tuple[np.ndarray, np.ndarray]:
     """Every ``stride``-th row and column of the mesh as polylines ``(lines, n, 2)``.
 
-    Each line keeps at most about ``points`` of its nodes (every k-th, the last
-    one always), so the drawing costs the same for any mesh size.
+    The last row and column are always among them, so a subsampled mesh still
+    shows its whole outer border. Each line keeps at most about ``points`` of
+    its nodes (every k-th, the last one always), so the drawing costs the same
+    for any mesh size.
     """
     h, w = positions.shape[:2]
-    along_rows = np.unique(np.append(np.arange(0, w, max(1, int(np.ceil(w / points)))), w - 1))
-    along_cols = np.unique(np.append(np.arange(0, h, max(1, int(np.ceil(h / points)))), h - 1))
-    rows = np.asarray(positions[::stride][:, along_rows], dtype=np.float64)
-    cols = np.asarray(positions[along_cols][:, ::stride], dtype=np.float64).transpose(1, 0, 2)
+    along_rows = line_indices(w, int(np.ceil(w / points)))
+    along_cols = line_indices(h, int(np.ceil(h / points)))
+    rows = np.asarray(positions[line_indices(h, stride)][:, along_rows], dtype=np.float64)
+    cols = np.asarray(positions[along_cols][:, line_indices(w, stride)],
+                      dtype=np.float64).transpose(1, 0, 2)
     return rows, cols
 
 
@@ -56,11 +68,19 @@ def draw_mesh(ax, positions: np.ndarray, stride: int, **style) -> None:
 
 def plot_grid(path: Path, reference: np.ndarray, positions: np.ndarray,
               title: str = "deformed mesh over the reference") -> None:
-    """The deformed mesh drawn over the reference image."""
+    """The deformed mesh drawn over the reference image.
+
+    A mesh of more than 48 nodes a side is drawn every k-th line (and its
+    border), at most 49 lines a side; the title then says so.
+    """
     fig = new_figure((5, 5))
     ax = fig.add_subplot()
     show_image(ax, reference, reference.shape)
-    draw_mesh(ax, positions, grid_lines_every(reference.shape))
+    stride = grid_lines_every(reference.shape)
+    draw_mesh(ax, positions, stride)
+    if stride > 1:
+        title += (f"\n(one mesh line in {stride} drawn, and the border; "
+                  f"mesh {positions.shape[1]} x {positions.shape[0]})")
     ax.set_title(title)
     ax.axis("off")
     save_figure(fig, path)
@@ -216,18 +236,25 @@ def snapshot_frames(snapshots: Sequence[tuple[int, np.ndarray]],
 
 def mesh_frames(reference: np.ndarray, frames: Sequence[tuple[str, np.ndarray]],
                 scale: int = 4) -> list[np.ndarray]:
-    """RGB frames (uint8) of the mesh over the reference, one per titled snapshot."""
+    """RGB frames (uint8) of the mesh over the reference, one per titled snapshot.
+
+    One figure is drawn for all frames: only the mesh and the title change
+    between them (a new figure per frame cost ten times the drawing).
+    """
     background = display_image(reference)
+    fig = new_figure((3, 3), dpi=80 * scale // 4)
+    ax = fig.add_subplot()
+    ax.imshow(background, cmap="gray", vmin=0, vmax=1, interpolation="nearest",
+              extent=image_extent(reference.shape))
+    image_axes(ax, reference.shape)
+    ax.axis("off")
+    stride = grid_lines_every(reference.shape, 24)
     rendered = []
     for title, positions in frames:
-        fig = new_figure((3, 3), dpi=80 * scale // 4)
-        ax = fig.add_subplot()
-        ax.imshow(background, cmap="gray", vmin=0, vmax=1, interpolation="nearest",
-                  extent=image_extent(reference.shape))
-        draw_mesh(ax, positions, grid_lines_every(reference.shape, 24))
-        image_axes(ax, reference.shape)
+        for collection in list(ax.collections):  # the previous frame's mesh
+            collection.remove()
+        draw_mesh(ax, positions, stride)
         ax.set_title(title, fontsize=7)
-        ax.axis("off")
         fig.canvas.draw()
         rendered.append(np.asarray(fig.canvas.buffer_rgba())[..., :3].copy())
     return rendered
@@ -248,7 +275,8 @@ def write_snapshots(folder: Path, reference: np.ndarray,
     for i, frame in enumerate(images):
         r, c = divmod(i, per_row)
         strip[r * h : (r + 1) * h, c * w : (c + 1) * w] = frame
-    Image.fromarray(strip).save(folder / "snapshots.png")
+    # zlib level 1: the strip of many frames spent more time compressing than drawing
+    Image.fromarray(strip).save(folder / "snapshots.png", compress_level=1)
     gif = [Image.fromarray(f) for f in images]
     gif[0].save(folder / "snapshots.gif", save_all=True, append_images=gif[1:],
                 duration=150, loop=0)
