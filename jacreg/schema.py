@@ -103,7 +103,7 @@ class RegularizationConfig(_Section):
 
 
 class OptimizeConfig(_Section):
-    step: float = Field(0.5, gt=0, le=10, description="RK4 step length h in pixels.")
+    step: float = Field(0.25, gt=0, le=10, description="Step length h in pixels (the thesis: 0.5).")
     adaptive_step: bool = Field(
         False, description="Per-node h: halve when a node's step reverses, regrow up to step."
     )

@@ -10,14 +10,14 @@ def test_defaults_fill_every_key():
     config = resolve({})
     assert config.mode == "global"
     assert config.stop.patience == 10 and config.stop.max_iterations == 500
-    assert config.optimize.step == 0.5
+    assert config.optimize.step == 0.25
 
 
 def test_thesis_preset_layers_under_the_file():
-    config = resolve({"preset": "thesis", "optimize": {"step": 0.25}})
+    config = resolve({"preset": "thesis", "optimize": {"step": 0.75}})
     assert config.optimize.fold_guard is False  # from the preset
     assert config.preprocess.blur.count == 32
-    assert config.optimize.step == 0.25  # the file wins over the preset
+    assert config.optimize.step == 0.75  # the file wins over the preset
     assert set(PRESETS) >= {"thesis", "default"}
 
 

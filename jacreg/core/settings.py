@@ -62,7 +62,7 @@ class RegularizationSettings:
 class StepSettings:
     """One iteration's objective and step (config section ``optimize``)."""
 
-    step: float = 0.5
+    step: float = 0.25
     adaptive_step: bool = False
     damping: float = THESIS_DAMPING
     objective: str = "ngf"
