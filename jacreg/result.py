@@ -283,22 +283,18 @@ def compute_metrics(
     less_similar = bool(after < (1 - DIVERGED_MI) * before)
     unaligned = bool(metrics["edge_alignment_after"] < EDGES_ALIGNED)  # False for NaN
     metrics["diverged"] = less_similar or unaligned
-    if unaligned and not less_similar:
-        warnings.warn(
-            "the registration did not align the images' edges (edge alignment "
-            f"{metrics['edge_alignment_after']:.2f}, below {EDGES_ALIGNED}): the images may be "
-            "unrelated, and the result is probably not usable"
-            + ("; the thesis preset can do this by design"
-               if result.config.preset == "thesis" else ""),
-            JacregWarning, stacklevel=4)
-    elif less_similar:
-        warnings.warn(
-            "the registration made the images less similar than not moving (mutual information "
-            f"{before:.2f} -> {after:.2f}); the result is "
-            "probably not usable: compare the settings with the defaults (jacreg validate)"
-            + ("; the thesis preset can do this by design"
-               if result.config.preset == "thesis" else ""),
-            JacregWarning, stacklevel=4)
+    if less_similar:
+        reason = ("the registration made the images less similar than not moving (mutual "
+                  f"information {before:.2f} -> {after:.2f}); the result is probably not usable: "
+                  "compare the settings with the defaults (jacreg validate)")
+    elif unaligned:
+        reason = ("the registration did not align the images' edges (edge alignment "
+                  f"{metrics['edge_alignment_after']:.2f}, below {EDGES_ALIGNED}): the images may "
+                  "be unrelated, and the result is probably not usable")
+    if metrics["diverged"]:
+        if result.config.preset == "thesis":
+            reason += "; the thesis preset can do this by design"
+        warnings.warn(reason, JacregWarning, stacklevel=4)
     if ground_truth is not None:
         truth = np.asarray(ground_truth, dtype=np.float64)
         epe, epe_identity = _endpoint_errors(result.rendering.field, truth, inside)
