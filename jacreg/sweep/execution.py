@@ -186,7 +186,7 @@ def _dask(tasks: Sequence[_Task], client) -> Iterator[tuple[_Task, dict[str, Any
     try:
         for task in tasks:
             future = client.submit(run_point, task.config, task.folder, pure=False,
-                                   key=f"jacreg-sweep-{token}-{task.point.run_id}")
+                                   key=f"jacreg-{token}-{task.point.run_id}")  # sweeps and batches
             futures[future] = task
         for future in dask_completed(list(futures)):
             yield futures[future], _outcome(future)
