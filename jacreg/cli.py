@@ -122,7 +122,16 @@ def _warnings_as_lines():
         yield
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings={"help_option_names": ["-h", "--help"]}, epilog=(
+    "\b\nConfig keys around the method (README, config reference):\n"
+    "  prealign: auto         guarded global pre-alignment (none, translation, rigid,\n"
+    "                         similarity, affine, auto)\n"
+    "  reference_mask: PATH   restrict the registration and the metrics to a mask\n"
+    "  matching_mask: PATH    (nonzero = inside)\n"
+    "  optimize.similarity    auto (SSD or intensity-free by the pair's contrast),\n"
+    "                         ssd, ncc, mi\n"
+    "  method                 jacobian, or a baseline: simpleitk-demons,\n"
+    "                         simpleitk-bspline, opencv-dis, opencv-farneback"))
 @click.version_option(__version__, prog_name="jacreg")
 @click.pass_context
 def main(ctx: click.Context) -> None:
