@@ -177,6 +177,12 @@ class StopConfig(_Section):
         description="Stop a full-size cycle after this many iterations without a new lowest "
         "cost (0 = off).",
     )
+    net_tol: float = Field(
+        0.0, ge=0, le=1e3,
+        description="Stop a full-size cycle when the nodes' mean net motion over the last 6 "
+        "iterations, per iteration, falls under this (px); unlike tol, nodes stepping back and "
+        "forth do not count as moving (0 = off).",
+    )
 
 
 class OutputConfig(_Section):
@@ -248,7 +254,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "blur": {"count": 32},
         },
         "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False},
-        "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0},
+        "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0,
+                 "net_tol": 0.0},
         "optimize": {
             "objective": "determinant",
             "step": 0.5,

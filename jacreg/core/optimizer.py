@@ -201,6 +201,50 @@ class CycleResult:
         return self.records[-1].iteration if self.records else 0
 
 
+#: ``stop.net_tol``: iterations over which the nodes' net motion is measured. Even, so that a
+#: node stepping back and forth between two points comes back exactly.
+NET_WINDOW = 6
+
+
+class NetMotion:
+    """How far the nodes got over the last window of iterations, against how far they stepped.
+
+    Every :data:`NET_WINDOW` iterations, the mean over nodes of the net motion
+    ``|p_t - p_{t-k}|`` and the mean path length travelled in between (the sum
+    of the iterations' mean ``|v|``). A node stepping ``h w_d`` forth and back
+    every iteration (the full-size cycles once their cost has bottomed out)
+    has a long path and no net motion, so mean ``|v|`` never falls under
+    ``tol`` while the net motion does. One copy of the positions and one pass
+    over the nodes per window, no loop over nodes.
+    """
+
+    def __init__(self, positions: np.ndarray, window: int = NET_WINDOW) -> None:
+        self.window = window
+        self.anchor = np.array(positions, dtype=np.float32, copy=True)
+        self.path = 0.0
+        self.steps = 0
+
+    def update(self, positions: np.ndarray, mean_step: float) -> tuple[float, float] | None:
+        """Feed one iteration's positions and mean |v|.
+
+        Returns
+        -------
+        (net, path) : tuple of float, or None
+            At a window's end, the mean net motion of the nodes over the window
+            and their mean path length (px); None inside a window.
+        """
+        self.path += mean_step
+        self.steps += 1
+        if self.steps < self.window:
+            return None
+        net = np.subtract(positions, self.anchor, dtype=np.float32)
+        net_mean = float(np.mean(np.abs(as_complex(net)), dtype=np.float64))
+        path = self.path
+        self.anchor[...] = positions  # the next window starts here (one copy, reused)
+        self.path, self.steps = 0.0, 0
+        return net_mean, path
+
+
 class SadOscillation:
     """The thesis's "confidential check" (METHOD section 5).
 
@@ -209,18 +253,30 @@ class SadOscillation:
     cycle also stops after that many iterations without a new lowest cost: the
     cycle no longer gains anything (the full-size cycles of a default run reach
     their lowest cost within a few iterations, then oscillate until the rises
-    add up to ``patience``).
+    add up to ``patience``). With ``net_tol`` (> 0) and the positions given
+    to :meth:`update`, a cycle stops when the nodes' mean net motion over a
+    window of iterations (:class:`NetMotion`), per iteration, falls under
+    ``net_tol`` px: ``tol`` for a mesh whose nodes go back and forth in place.
+    Unlike the cost, that does not fire while the nodes are still travelling.
     """
 
-    def __init__(self, stop: StopSettings, initial_cost: float) -> None:
+    def __init__(self, stop: StopSettings, initial_cost: float,
+                 positions: np.ndarray | None = None) -> None:
         self.stop = stop
         self.previous = initial_cost
         self.rises = 0
         self.best = initial_cost
         self.best_iteration = 0
+        net_tol = getattr(stop, "net_tol", 0.0)
+        self.motion = NetMotion(positions) if net_tol > 0 and positions is not None else None
 
-    def update(self, iteration: int, cost: float, mean_step: float) -> str | None:
-        """Feed one iteration; return the stop reason, or None to go on."""
+    def update(self, iteration: int, cost: float, mean_step: float,
+               positions: np.ndarray | None = None) -> str | None:
+        """Feed one iteration; return the stop reason, or None to go on.
+
+        ``positions`` (H, W, 2), the nodes after this iteration, feed the
+        ``net_tol`` rule (ignored when it is off).
+        """
         if cost > self.previous:
             self.rises += 1
         self.previous = cost
@@ -231,6 +287,10 @@ class SadOscillation:
         stall = getattr(self.stop, "stall", 0)
         if stall and iteration - self.best_iteration >= stall:
             return "stalled"
+        if self.motion is not None and positions is not None:
+            motion = self.motion.update(positions, mean_step)
+            if motion is not None and motion[0] < self.stop.net_tol * self.motion.window:
+                return "no-net-motion"
         if mean_step < self.stop.tol:
             return "converged"
         if iteration >= self.stop.max_iterations:
@@ -309,7 +369,7 @@ def run_cycle(
     coupling = coupling_of(mode)
     records = [_record(0, current, 0.0, decomposition.classes, count_regions)]
     snapshots = [(0, positions.copy())] if snapshot_every else []
-    rule = SadOscillation(stop, records[0].cost)
+    rule = SadOscillation(stop, records[0].cost, positions)
     det_initial = current.det  # evaluations are new arrays: a reference stays frozen
     started = time.perf_counter()
     iteration = 0
@@ -342,7 +402,7 @@ def run_cycle(
             on_iteration(record)
         if snapshot_every and iteration % snapshot_every == 0:
             snapshots.append((iteration, positions.copy()))
-        verdict = rule.update(iteration, record.cost, mean_step)
+        verdict = rule.update(iteration, record.cost, mean_step, positions)
         if verdict is not None:
             reason = verdict
             break

@@ -85,12 +85,13 @@ def information_scale(config: StepSettings, factor: int) -> float:
 def level_stop(stop: StopSettings, factor: int) -> StopSettings:
     """The stopping rule at a level: ``tol`` is a mean step in image pixels.
 
-    ``stall`` counts in full-size cycles only: a downsampled cycle's cost keeps
-    falling slowly through its oscillation, and its iterations are cheap.
+    ``stall`` and ``net_tol`` count in full-size cycles only: a downsampled
+    cycle's cost keeps falling slowly through its oscillation, and its iterations
+    are cheap.
     """
     if factor == 1:
         return stop
-    return replace(StopSettings.coerce(stop), tol=stop.tol / factor, stall=0)
+    return replace(StopSettings.coerce(stop), tol=stop.tol / factor, stall=0, net_tol=0.0)
 
 
 def side_scale(shape: tuple[int, int]) -> float:
