@@ -178,7 +178,7 @@ class StopConfig(_Section):
         "cost (0 = off).",
     )
     net_tol: float = Field(
-        0.008, ge=0, le=1e3,
+        0.004, ge=0, le=1e3,
         description="Stop a full-size cycle when the nodes' mean net motion over the last 6 "
         "iterations, per iteration, falls under this (px); unlike tol, nodes stepping back and "
         "forth do not count as moving (0 = off).",

@@ -346,3 +346,16 @@ def test_auto_tries_a_scale_only_on_a_pair_of_one_intensity_distribution(name, m
     reference, matching = _pair(name, 64)[:2]
     assert _prealign_models(reference, matching, "auto", None, None) == models
     assert _prealign_models(reference, matching, "similarity", None, None) == "similarity"
+
+
+@pytest.mark.parametrize("name", ["phantom_rot10_nonmonotone", "phantom_rot10_t2bias"])
+def test_guard_keeps_a_true_rotation_across_a_non_monotone_contrast(name):
+    # NGF gains only 3-4 % there (under the 4.5 % margin); the mutual information rises 10-20 %
+    reference, matching, truth = _pair(name, 128)
+    kept = prealign.guarded_estimate(reference, matching, "rigid")
+    assert kept.kept == "rigid"
+    assert abs(prealign.angle_and_scale(kept.matrix)[0] - 10.0) < 1.0
+    # and the elastic pairs' spurious fits stay out, whatever the contrast
+    for elastic in ("elastic", "elastic_nonmonotone", "elastic_t2bias"):
+        reference, matching, _ = _pair(elastic, 128)
+        assert prealign.guarded_estimate(reference, matching, "rigid").kept == "none"

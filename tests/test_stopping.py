@@ -113,5 +113,5 @@ def test_a_registration_records_the_stop_reason():
 def test_the_rule_is_on_by_default():
     # measured (issue 13): mono mean EPE ratio 0.1197 -> 0.1136, multi 0.656 -> 0.660,
     # a default 256 px run 0.37-0.64x the time
-    assert StopSettings().net_tol == 0.008
-    assert resolve({}, {}).stop.net_tol == 0.008
+    assert StopSettings().net_tol == 0.004
+    assert resolve({}, {}).stop.net_tol == 0.004

@@ -124,6 +124,15 @@ GUARD_BINS = 16
 #: transforms of the bundled pairs (up to 45 degrees with a scale of 1.1) cover 0.63 or more.
 GUARD_MIN_COVERAGE = 0.55
 
+#: A fit that lowers the NGF dissimilarity by only this share of the margin still passes when
+#: it raises the mutual information by :data:`GUARD_MI_RISE` (relative). Across a non-monotone
+#: or T2-like contrast the edge measure gains less for a correct fit (the phantom turned 10
+#: degrees: 2.9-4.3 % where the margin is 4.5 %), while the mutual information rises by
+#: 9.5-20 %; the spurious fits of the bundled elastic and two-channel pairs raise it by 6.3 %
+#: at most.
+GUARD_MI_ASSIST = 0.55
+GUARD_MI_RISE = 0.09
+
 
 @dataclass(frozen=True)
 class Guarded:
@@ -160,10 +169,14 @@ def guarded_estimate(reference: np.ndarray, matching: np.ndarray, kind: str = "a
     coarsest pyramid level (the one the estimate's start is chosen on) and the pixels
     both cover, it lowers the NGF dissimilarity (:func:`gradient_dissimilarities`) by
     at least ``margin`` (against the identity) or ``step_margin`` (against the simpler
-    model), relative, and does not lower the mutual information of the intensities.
-    Both are modality-independent; NGF judges the edges, and mutual information vetoes
-    a fit that NGF alone likes on a non-monotone contrast. When no model passes, the
-    identity is kept.
+    model), relative, and does not lower the mutual information of the intensities;
+    a smaller NGF gain (:data:`GUARD_MI_ASSIST` of the margin) passes when the mutual
+    information rises by :data:`GUARD_MI_RISE`. A fit must also leave
+    :data:`GUARD_MIN_COVERAGE` of the reference covered. Both measures are
+    modality-independent; NGF judges the edges, and mutual information vetoes a fit
+    that NGF alone likes on a non-monotone contrast, or vouches for one whose edges
+    change contrast too much for NGF to gain the full margin. When no model passes,
+    the identity is kept.
 
     Parameters
     ----------
@@ -216,7 +229,11 @@ def _passes(levels: list[tuple[np.ndarray, np.ndarray]], base: np.ndarray,
     base_mi, candidate_mi = (
         mutual_information(ref[common], np.clip(resample(mat, m), 0, 1)[common], GUARD_BINS)
         for m in scaled)
-    return candidate_d <= (1 - margin) * base_d and candidate_mi >= base_mi
+    if candidate_mi < base_mi:
+        return False
+    drop = 1 - candidate_d / base_d if base_d > 0 else 0.0
+    return drop >= margin or (drop >= GUARD_MI_ASSIST * margin
+                              and candidate_mi >= (1 + GUARD_MI_RISE) * base_mi)
 
 
 def identity() -> np.ndarray:

@@ -95,7 +95,7 @@ class StopSettings:
     max_iterations: int = 500
     tol: float = 1e-3
     stall: int = 0
-    net_tol: float = 0.008
+    net_tol: float = 0.004
 
     @classmethod
     def coerce(cls, source: Any) -> StopSettings:
