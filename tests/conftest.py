@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -53,3 +54,12 @@ def smooth_pair():
         )
 
     return blobs(0.0, 0.0), blobs(1.0, 0.5)
+
+
+@pytest.fixture(scope="session")
+def make_samples():
+    """The sample generator script (samples/make_samples.py), imported from its path."""
+    spec = importlib.util.spec_from_file_location("make_samples", SAMPLES / "make_samples.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

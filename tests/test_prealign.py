@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import cv2
@@ -149,10 +148,7 @@ def test_compose_carries_the_matching_image_like_resample_then_field():
 PREALIGN_MANIFEST = json.loads((SAMPLES / "prealign" / "manifest.json").read_text())
 
 
-def test_prealign_samples_are_the_generators_and_follow_the_convention():
-    spec = importlib.util.spec_from_file_location("make_samples", SAMPLES / "make_samples.py")
-    make_samples = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(make_samples)
+def test_prealign_samples_are_the_generators_and_follow_the_convention(make_samples):
     assert {(e["size"], e["pair"]) for e in PREALIGN_MANIFEST} == {
         (size, pair) for size in (32, 64, 128) for pair in make_samples.SIMILARITY_PAIRS}
     for entry in (e for e in PREALIGN_MANIFEST if e["size"] == 32):

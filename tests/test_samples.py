@@ -5,7 +5,6 @@ Field convention under test: ``reference(x) = matching(x + u(x))``, i.e.
 approximates ``reference``.
 """
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -51,15 +50,6 @@ def interior_mad(a, b, border=0.1):
     bh, bw = int(round(border * h)), int(round(border * w))
     diff = np.abs(a.astype(np.float64) - b.astype(np.float64))
     return diff[bh : h - bh, bw : w - bw].mean()
-
-
-@pytest.fixture(scope="module")
-def make_samples():
-    """The generator script, imported from its path."""
-    spec = importlib.util.spec_from_file_location("make_samples", SAMPLES / "make_samples.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_manifest_lists_every_size_and_pair(make_samples):

@@ -1,6 +1,5 @@
 """Multi-modal registration: the multi-modal samples, the similarity terms and their checks."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -13,15 +12,6 @@ from jacreg.errors import JacregWarning
 SAMPLES = Path(__file__).parents[1] / "samples"
 MULTI = [e for e in json.loads((SAMPLES / "manifest.json").read_text())
          if e.get("modality") == "multi"]
-
-
-@pytest.fixture(scope="module")
-def make_samples():
-    """The sample generator, imported from its path."""
-    spec = importlib.util.spec_from_file_location("make_samples", SAMPLES / "make_samples.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _interior_mad(a, b):

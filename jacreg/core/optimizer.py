@@ -76,7 +76,7 @@ def gradient_step(
         weight[current.free] = 0.0
     if nodes.passive is not None:  # outside the matching mask: no data force (core.masks)
         weight[nodes.passive] = 0.0
-    integrator = getattr(config, "integrator", "rk4")
+    integrator = config.integrator
     if integrator not in INTEGRATORS:
         raise ValueError(f"unknown integrator {integrator!r}; one of {', '.join(INTEGRATORS)}")
     if integrator != "rk4":
@@ -267,8 +267,7 @@ class SadOscillation:
         self.rises = 0
         self.best = initial_cost
         self.best_iteration = 0
-        net_tol = getattr(stop, "net_tol", 0.0)
-        self.motion = NetMotion(positions) if net_tol > 0 and positions is not None else None
+        self.motion = NetMotion(positions) if stop.net_tol > 0 and positions is not None else None
 
     def update(self, iteration: int, cost: float, mean_step: float,
                positions: np.ndarray | None = None) -> str | None:
@@ -284,7 +283,7 @@ class SadOscillation:
             self.best, self.best_iteration = cost, iteration
         if self.rises > self.stop.patience:
             return "sad-oscillation"
-        stall = getattr(self.stop, "stall", 0)
+        stall = self.stop.stall
         if stall and iteration - self.best_iteration >= stall:
             return "stalled"
         if self.motion is not None and positions is not None:
