@@ -822,7 +822,6 @@ def _speed_row(data, mode, size):
     return next((r for r in data["speed"] if r["mode"] == mode and r["size"] == size), None)
 
 
-#: The targets of issue 5 (on 2 cores), each evaluated from the measured figures.
 def _decomposition(data):
     cost = data.get("decomposition")
     if not cost:
@@ -866,11 +865,32 @@ def _scaling_memory(data):
     return row["bytes_per_node"], f"{row['bytes_per_node']:.0f} B/node (tracemalloc)"
 
 
+def _whole_command(data):
+    entry = data.get("whole_command")
+    if not entry or entry.get("size") != 256:
+        return None
+    ours, theirs = entry["times"]["jacreg default"], entry["times"]["simpleitk-demons"]
+    return ours / theirs, f"{ours:.1f} s vs {theirs:.1f} s ({ours / theirs:.1f}x)"
+
+
+def _warm_startup(data):
+    """Import plus kernel loading: the import, and what a warm kernel run adds to the numpy run."""
+    times = data.get("startup")
+    if not times:
+        return None
+    loading = max(0.0, times["kernel run, warm"] - times["numpy-path run"])
+    value = times["import jacreg"] + loading
+    return value, (f"{value:.2f} s (import {times['import jacreg']:.2f} s + kernel loading "
+                   f"{loading:.2f} s; cold run {times['kernel run, cold']:.1f} s)")
+
+
+#: The thresholds are issue 13's (node-updates, demons' time at every size, start-up) and
+#: issue 5's (linearity, memory, decomposition).
 TARGETS = [
-    Target("global node-updates/s at 512 px", ">= 10 M/s", _rate("global", 512),
-           lambda v: v >= 10e6),
-    Target("local-non-rigid node-updates/s at 512 px", ">= 5 M/s",
-           _rate("local-non-rigid", 512), lambda v: v >= 5e6),
+    Target("global node-updates/s at 512 px", ">= 40 M/s", _rate("global", 512),
+           lambda v: v >= 40e6),
+    Target("local-non-rigid node-updates/s at 512 px", ">= 25 M/s",
+           _rate("local-non-rigid", 512), lambda v: v >= 25e6),
     *[Target(f"{m} per-iteration time 1024 px / 256 px", "<= 20x", _linearity(m, 256, 1024),
              lambda v: v <= 20.0) for m in MODES],
     Target("default full run vs SimpleITK demons at 256 px (wall time)", "<= 1x", _compare,
@@ -885,6 +905,10 @@ TARGETS = [
              _accuracy_kept(z), lambda v: v <= 0.0) for z in (512, 1024, 2048)],
     Target("peak memory of a default run at 2048 px (scaling pair)", "<= 300 B/node",
            _scaling_memory, lambda v: v <= 300.0),
+    Target("whole `jacreg run` command vs the demons command, 256 px (wall time)", "<= 1x",
+           _whole_command, lambda v: v <= 1.0),
+    Target("warm start-up overhead (import plus kernel loading)", "< 1 s", _warm_startup,
+           lambda v: v < 1.0),
 ]
 
 
