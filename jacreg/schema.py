@@ -165,6 +165,21 @@ class OptimizeConfig(_Section):
         description="Scheme of a node's own step along the unit descent direction: classical "
         "Runge-Kutta 4 (4 evaluations per iteration), Heun (2) or Euler (1).",
     )
+    step_scale: Literal["unit", "percentile"] = Field(
+        "unit",
+        description="A node's own step length: h for every node (unit), or h min(|grad c_k| / "
+        "P, 1) with P the step_percentile of the cost gradient's norm over the moving nodes "
+        "(percentile: weak, noisy gradients move less; the numpy path, not the kernels).",
+    )
+    step_percentile: float = Field(
+        99.0, gt=0, le=100,
+        description="Percentile P of |grad c| that takes a full step h (step_scale: percentile).",
+    )
+    cost_gradient: Literal["analytic", "difference"] = Field(
+        "analytic",
+        description="The cost's gradient: analytic, or central differences of the sampled cost "
+        "at +-0.5 px (smoother on noisy pairs; the numpy path, not the kernels).",
+    )
 
 
 class StopConfig(_Section):
@@ -271,6 +286,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "outside": "zero",
             "max_displacement": 0.0,
             "integrator": "rk4",
+            "step_scale": "unit",
+            "cost_gradient": "analytic",
             "regularization": {
                 "kind": "neighbour-average",
                 "weight": 1.0,

@@ -96,6 +96,8 @@ class Evaluation:
     free: np.ndarray | None  # bool (H, W): nodes exempt from own motion (plateaus), or None
     sad: float | None = None  # sum |det| when the kernel computed it (jacreg.core.kernels)
     total_cost: float | None = None  # sum of the cost, likewise
+    # |grad_p c| per node (H, W), kept for optimize.step_scale: percentile (numpy path only)
+    strength: np.ndarray | None = None
 
 
 def objective_of(settings: StepSettings) -> Objective:
@@ -205,7 +207,7 @@ def evaluate(
     if compiled_applies(nodes, config, shape[0] * shape[1]):
         return _evaluate_compiled(fields, nodes, positions, config, direction_only)
     direction = np.empty((*shape, 2), dtype=np.float32)
-    det = cost = free = None
+    det = cost = free = strength = None
     if nodes.similarity is not None:  # global / windowed statistics: once per evaluation
         sampled = sample(fields.values, positions)
         # with a reference mask, only the nodes whose position reads some inside (s > 0) count
@@ -224,7 +226,10 @@ def evaluate(
         if part.free is not None:
             free = np.zeros(shape, bool) if free is None else free
             free[rows] = part.free
-    return Evaluation(det=det, cost=cost, direction=direction, free=free)
+        if part.strength is not None:
+            strength = np.empty(shape, np.float32) if strength is None else strength
+            strength[rows] = part.strength
+    return Evaluation(det=det, cost=cost, direction=direction, free=free, strength=strength)
 
 
 def compiled_applies(nodes: NodeFeatures, config: StepSettings, count: int) -> bool:
@@ -232,9 +237,11 @@ def compiled_applies(nodes: NodeFeatures, config: StepSettings, count: int) -> b
 
     Only for the built-in objectives, and only with the SSD intensity term: the kernels
     fuse that term inline and know nothing of the ``ncc``/``mi`` states, which would
-    otherwise be silently replaced by SSD.
+    otherwise be silently replaced by SSD. Nor do they return the cost gradient's
+    strength that ``optimize.step_scale: percentile`` scales the steps by.
     """
     return (nodes.similarity is None and kernels.objective_code(objective_of(config)) >= 0
+            and config.step_scale == "unit" and config.cost_gradient == "analytic"
             and kernels.available(count))
 
 
@@ -414,6 +421,8 @@ def evaluate_rows(
         raw_norm *= scale
         free = ((raw_norm < config.plateau_threshold)
                 | (nodes.grad_norm[rows] < config.plateau_threshold))
+    if config.cost_gradient == "difference" and nodes.similarity is None:
+        grad = _difference_gradient(fields, nodes, rows, positions, config)
     # unit direction -grad / |grad|, zero where |grad| is ~0
     norm = np.abs(grad)
     tiny = np.float32(1e-12)
@@ -421,7 +430,49 @@ def evaluate_rows(
     if free is not None:
         inverse[free] = 0.0
     direction = np.multiply(grad, inverse, out=grad)
-    return Evaluation(det=det, cost=cost, direction=direction, free=free)
+    # the first stage's |grad c| scales the step (optimize.step_scale); RK4's later stages
+    # (direction_only) need only their directions
+    strength = norm if config.step_scale != "unit" and not direction_only else None
+    return Evaluation(det=det, cost=cost, direction=direction, free=free, strength=strength)
+
+
+#: Half the spacing (px) of :func:`_difference_gradient`'s central differences.
+DIFFERENCE_HALF_STEP = np.float32(0.5)
+
+
+def _sampled_cost(fields: ReferenceFields, nodes: NodeFeatures, rows: slice,
+                  positions: np.ndarray, config: StepSettings) -> np.ndarray:
+    """Each node's cost at ``positions`` (objective + the inline SSD term), nothing else."""
+    values = sample(fields.values, positions, config.outside)
+    gradient = values.view(np.complex64)[..., 0]
+    objective = objective_of(config)
+    product = gradient * nodes.m_conj[rows]
+    det = _rounded_to_zero(np.negative(product.imag), product)
+    known = {"m_square": nodes.m_square[rows]} if objective.takes_m_square else {}
+    cost = objective.cost_factors(gradient, nodes.m_x[rows], nodes.m_y[rows], det, False,
+                                  **known)[0]
+    if config.intensity_weight > 0:
+        residual = np.subtract(values[..., 2], nodes.value[rows])
+        cost += np.float32(config.intensity_weight) * residual * residual
+    return cost
+
+
+def _difference_gradient(fields: ReferenceFields, nodes: NodeFeatures, rows: slice,
+                         positions: np.ndarray, config: StepSettings) -> np.ndarray:
+    """``grad_p c`` (complex) by central differences of the sampled cost at +-0.5 px.
+
+    ``optimize.cost_gradient: difference``: the cost's slope over one pixel rather
+    than its derivative at the point, which on noisy or aliased pairs is smoother
+    (issue 14's dense sketch). Four more samplings of the reference per evaluation.
+    """
+    offsets = ((DIFFERENCE_HALF_STEP, 0.0), (0.0, DIFFERENCE_HALF_STEP))
+    slopes = []
+    for dx, dy in offsets:
+        shift = np.array([dx, dy], np.float32)
+        ahead = _sampled_cost(fields, nodes, rows, positions + shift, config)
+        behind = _sampled_cost(fields, nodes, rows, positions - shift, config)
+        slopes.append(np.subtract(ahead, behind, out=ahead))  # / (2 * 0.5 px)
+    return (slopes[0] + np.complex64(1j) * slopes[1]).astype(np.complex64)
 
 
 # ---------------------------------------------------------------------------

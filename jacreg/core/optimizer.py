@@ -51,6 +51,25 @@ def damping_weight(cost: np.ndarray, d_ref: float) -> np.ndarray:
     return np.minimum(cost / d_ref, np.float32(1.0))
 
 
+def strength_weight(strength: np.ndarray, active: np.ndarray, percentile: float) -> np.ndarray:
+    """Step factor ``min(|grad c_k| / P, 1)`` of ``optimize.step_scale: percentile``.
+
+    ``P`` is the ``percentile`` of ``|grad c|`` over the ``active`` nodes (bool (H, W):
+    those that take an own step), so that nodes on the strongest edges move ``h`` and a
+    node whose cost barely changes under motion (noise, a plateau) moves proportionally
+    less, instead of one unit step whatever its gradient. All ones when no active node
+    has a gradient (nothing to compare with).
+    """
+    values = strength[active]
+    values = values[values > 0]
+    if values.size == 0:
+        return np.ones_like(strength)
+    scale = np.float32(np.percentile(values, percentile))
+    if not scale > 0:
+        return np.ones_like(strength)
+    return np.minimum(strength / scale, np.float32(1.0))
+
+
 def gradient_step(
     fields: ReferenceFields,
     nodes: NodeFeatures,
@@ -67,7 +86,8 @@ def gradient_step(
     evaluations) or Euler's (one: the current direction). ``current`` is the
     evaluation at ``positions`` (the first stage ``k1``), passed in because the
     caller has it already. ``lengths`` (H, W) gives each node its own ``h``
-    (adaptive steps); default ``config.step`` for all.
+    (adaptive steps); default ``config.step`` for all. With ``config.step_scale``
+    ``percentile`` the weight also has the factor of :func:`strength_weight`.
     """
     shape = positions.shape[:2]
     positions = np.ascontiguousarray(positions, dtype=np.float32)
@@ -76,6 +96,8 @@ def gradient_step(
         weight[current.free] = 0.0
     if nodes.passive is not None:  # outside the matching mask: no data force (core.masks)
         weight[nodes.passive] = 0.0
+    if config.step_scale == "percentile" and current.strength is not None:
+        weight *= strength_weight(current.strength, weight > 0, config.step_percentile)
     integrator = config.integrator
     if integrator not in INTEGRATORS:
         raise ValueError(f"unknown integrator {integrator!r}; one of {', '.join(INTEGRATORS)}")

@@ -80,6 +80,9 @@ class StepSettings:
     mi_bins: int = 16
     max_displacement: float = 0.25
     integrator: str = "rk4"
+    step_scale: str = "unit"
+    step_percentile: float = 99.0
+    cost_gradient: str = "analytic"
 
     @classmethod
     def coerce(cls, source: Any) -> StepSettings:
