@@ -178,7 +178,8 @@ class OptimizeConfig(_Section):
     cost_gradient: Literal["analytic", "difference"] = Field(
         "analytic",
         description="The cost's gradient: analytic, or central differences of the sampled cost "
-        "at +-0.5 px (smoother on noisy pairs; the numpy path, not the kernels).",
+        "at +-0.5 px (the SSD term or none: similarity ncc and mi keep the analytic one; the "
+        "numpy path, not the kernels).",
     )
 
 

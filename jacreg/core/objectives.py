@@ -463,7 +463,9 @@ def _difference_gradient(fields: ReferenceFields, nodes: NodeFeatures, rows: sli
 
     ``optimize.cost_gradient: difference``: the cost's slope over one pixel rather
     than its derivative at the point, which on noisy or aliased pairs is smoother
-    (issue 14's dense sketch). Four more samplings of the reference per evaluation.
+    (issue 14's dense sketch). Four more samplings of the reference per evaluation;
+    with ``similarity: ncc | mi`` (whose terms need their states' gradients) the
+    analytic gradient stays.
     """
     offsets = ((DIFFERENCE_HALF_STEP, 0.0), (0.0, DIFFERENCE_HALF_STEP))
     slopes = []
