@@ -40,7 +40,10 @@ from ..core.sampling import image_gradient
 #: Spatial area of one mesh triangle (half a pixel cell).
 TRIANGLE_AREA = 0.5
 _INSIDE_EPS = 1e-9
-_CHUNK = 1 << 22  # candidate bins per vectorised batch
+_CHUNK = 1 << 20  # (triangle, bin row) entries per vectorised batch
+#: Bin centres this close (relative to the triangle's size, in bins) to a triangle's edge
+#: crossing, or rows this close to its lowest or highest vertex, are tested exactly.
+_TIE = 1e-6
 #: Data-domain triangles smaller than this (in bins^2) deposit their mass at the centroid bin.
 _MIN_BIN_AREA = 1.0
 
@@ -182,18 +185,21 @@ def _splat(
     (scanline) rather than per bounding box: each row's candidate columns are
     the span between the row's crossings with the triangle's edges, widened by
     a hair. Only the bins where a tie can occur are tested exactly
-    (barycentric, top-left rule on shared edges): the two end columns of every
-    span, and every column of a triangle's first and last bin row (where a
-    horizontal edge can pass through the bin centres). The columns strictly
-    between the ends of the other rows lie a bin inside the cross-section, so
-    they are added as runs into a per-row difference array (a start and an
-    end per run instead of one entry per bin: the CSP of a 256 px pair
-    covers millions of bins). ``hits[t]`` counts the bins triangle ``t``
-    covered. Triangles must be counter-clockwise.
+    (barycentric, top-left rule on shared edges): the columns whose centre
+    lies within :data:`_TIE` (relative) of a crossing, and every column of a
+    bin row whose centre lies that close to the triangle's lowest or highest
+    vertex (where a horizontal edge can pass through the bin centres). The
+    other columns of a span lie clearly inside the cross-section, so they are
+    added as runs into a per-row difference array (a start and an end per run
+    instead of one entry per bin: the CSP of a 256 px pair covers millions of
+    bins, and testing the two end columns of every row exactly cost seconds).
+    ``hits[t]`` counts the bins triangle ``t`` covered. Triangles must be
+    counter-clockwise.
     """
     tol = 1e-7
-    r0 = np.clip(np.ceil(vs.min(axis=1) - 0.5 - tol), 0, bins).astype(np.int64)
-    r1 = np.clip(np.floor(vs.max(axis=1) - 0.5 + tol), -1, bins - 1).astype(np.int64)
+    low, high = vs.min(axis=1), vs.max(axis=1)
+    r0 = np.clip(np.ceil(low - 0.5 - tol), 0, bins).astype(np.int64)
+    r1 = np.clip(np.floor(high - 0.5 + tol), -1, bins - 1).astype(np.int64)
     rows = np.maximum(r1 - r0 + 1, 0)
     keep = keep[rows[keep] > 0]
     # edge k runs from vertex k+1 to k+2 (opposite vertex k); the shared edge of two
@@ -203,34 +209,53 @@ def _splat(
     ua, va = np.roll(us, -1, axis=1), np.roll(vs, -1, axis=1)  # start vertex of each edge
     owned = (dv > 0) | ((dv == 0) & (du < 0))
     twice_area = np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0])
-    span_u = np.ptp(us, axis=1)
+    span_u, span_v = np.ptp(us, axis=1), high - low
+    # each edge's line as u = start + slope * v, split into the left edges (dv < 0, whose
+    # crossings bound a row from below) and the right ones (dv > 0); -inf / +inf elsewhere,
+    # so a row's span is [max of the left crossings, min of the right ones]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = np.where(dv != 0, du / dv, 0.0)
+    start = ua - slope * va
+    left_start = np.where(dv < 0, start, -np.inf)
+    right_start = np.where(dv > 0, start, np.inf)
+    left_slope, right_slope = np.where(dv < 0, slope, 0.0), np.where(dv > 0, slope, 0.0)
     # the interior runs: weight and coverage count per row, differenced along the row
     run_weight = np.zeros(bins * (bins + 1))
     run_count = np.zeros(bins * (bins + 1), dtype=np.int64)
-    # batches of whole triangles of about _CHUNK candidates: the two end rows (each at most
-    # the triangle's width) and two per other row, plus the per-row entries
-    for batch in triangle_batches(keep, 2 * span_u[keep] + 3 * rows[keep] + 4, _CHUNK):
+    # batches of whole triangles of about _CHUNK per-row entries
+    for batch in triangle_batches(keep, rows[keep] + 4, _CHUNK):
         # one entry per (triangle, bin row): the columns between the edge crossings
         tri = np.repeat(batch, rows[batch])
         row = r0[tri] + _spans(rows[batch])
         pv = row + 0.5
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cross = ua[tri] + du[tri] * (pv[:, None] - va[tri]) / dv[tri]  # (N, 3)
-        lo = np.where(dv[tri] < 0, cross, -np.inf).max(axis=1)
-        hi = np.where(dv[tri] > 0, cross, np.inf).min(axis=1)
+        lo = (left_start[tri] + left_slope[tri] * pv[:, None]).max(axis=1)
+        hi = (right_start[tri] + right_slope[tri] * pv[:, None]).min(axis=1)
         margin = tol * (1.0 + span_u[tri])
         c0 = np.clip(np.ceil(lo - 0.5 - margin), 0, bins).astype(np.int64)
         c1 = np.clip(np.floor(hi - 0.5 + margin), -1, bins - 1).astype(np.int64)
-        cols = np.maximum(c1 - c0 + 1, 0)
-        ends = (row == r0[tri]) | (row == r1[tri])  # a triangle's first or last bin row
-        inner = np.where(ends, 0, np.maximum(cols - 2, 0))  # columns c0 + 1 .. c1 - 1
-        _add_runs(run_weight, run_count, row, c0 + 1, inner, weight[tri], bins)
+        c1 = np.maximum(c1, c0 - 1)
+        # the columns clearly inside: d0 .. d1; the ones in c0 .. c1 beside them are tested
+        tie = _TIE * (1.0 + span_u[tri])
+        d0 = np.clip(np.ceil(lo - 0.5 + tie), c0, c1 + 1).astype(np.int64)
+        d1 = np.clip(np.floor(hi - 0.5 - tie), d0 - 1, c1).astype(np.int64)
+        # a row through (nearly) the lowest or highest vertex: all its columns are tested
+        flat = _TIE * (1.0 + span_v[tri])
+        near = (pv - low[tri] <= flat) | (high[tri] - pv <= flat)
+        d0, d1 = np.where(near, c1 + 1, d0), np.where(near, c1, d1)
+        inner = d1 - d0 + 1
+        _add_runs(run_weight, run_count, row, d0, inner, weight[tri], bins)
         hits += np.bincount(tri, weights=inner, minlength=hits.size).astype(np.int64)
-        # the bins tested exactly: all of an end row, else the span's first and last
-        tested = np.where(ends, cols, np.minimum(cols, 2))
-        step = np.where(ends, 1, np.maximum(cols - 1, 1))
+        # the columns tested exactly: c0 .. d0 - 1 and d1 + 1 .. c1
+        before, after = d0 - c0, c1 - d1
+        tested = before + after
+        some = tested > 0
+        tri, row, c0, d1 = tri[some], row[some], c0[some], d1[some]
+        before, tested = before[some], tested[some]
+        local = _spans(tested)
+        first = np.repeat(before, tested)
+        col = np.where(local < first, np.repeat(c0, tested) + local,
+                       np.repeat(d1 + 1, tested) + local - first)
         tri, row = np.repeat(tri, tested), np.repeat(row, tested)
-        col = np.repeat(c0, tested) + _spans(tested) * np.repeat(step, tested)
         pu, pv = col + 0.5, row + 0.5
         inside = np.ones(tri.size, dtype=bool)
         for k in range(3):
@@ -238,8 +263,8 @@ def _splat(
             lam = du[tri, k] * (pv - va[tri, k]) - dv[tri, k] * (pu - ua[tri, k])
             lam /= twice_area[tri]
             inside &= (lam > _INSIDE_EPS) | ((lam >= -_INSIDE_EPS) & owned[tri, k])
-        tri, flat = tri[inside], row[inside] * bins + col[inside]
-        density += np.bincount(flat, weights=weight[tri], minlength=density.size)
+        tri, flat_bins = tri[inside], row[inside] * bins + col[inside]
+        density += np.bincount(flat_bins, weights=weight[tri], minlength=density.size)
         hits += np.bincount(tri, minlength=hits.size)
     covered = np.cumsum(run_count.reshape(bins, bins + 1), axis=1)[:, :bins] > 0
     runs = np.cumsum(run_weight.reshape(bins, bins + 1), axis=1)[:, :bins]
