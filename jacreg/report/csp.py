@@ -391,6 +391,24 @@ def _csp_colormap():
     ).with_extremes(bad="white")
 
 
+def segments_artist(segments: np.ndarray, colour: str, width: float):
+    """Line segments ``(N, 2, 2)`` as one path artist (a move and a line per segment).
+
+    Drawn like a :class:`~matplotlib.collections.LineCollection` of the same
+    segments, width and colour, but as a single path: a collection makes a
+    path object per segment, which for the ~100 000 segments of a 256 px pair
+    cost seconds of the picture's time.
+    """
+    from matplotlib.patches import PathPatch
+    from matplotlib.path import Path as MplPath
+
+    segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
+    codes = np.tile(np.array([MplPath.MOVETO, MplPath.LINETO], dtype=MplPath.code_type),
+                    len(segments))
+    return PathPatch(MplPath(segments.reshape(-1, 2), codes), fill=False, edgecolor=colour,
+                     linewidth=width, capstyle="butt")
+
+
 def plot_csp(
     path: str | Path,
     reference: np.ndarray,
@@ -424,7 +442,6 @@ def plot_csp(
     D. Lehmann, H. Theisel, "Discontinuities in continuous scatter plots",
     IEEE TVCG 16(6), 2010.
     """
-    from matplotlib.collections import LineCollection
     from matplotlib.colors import LogNorm
 
     from .images import SIGN_CMAP, new_figure, save_figure
@@ -449,7 +466,7 @@ def plot_csp(
     ax_d.imshow(classes, cmap=SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
     ax_d.set_title("(f) Jacobian sign: negative red, zero green, positive blue", fontsize=9)
     for ax, colour in ((ax_fr, line_color), (ax_fm, line_color), (ax_d, "#ffdd00")):
-        ax.add_collection(LineCollection(curves.spatial, colors=colour, linewidths=width))
+        ax.add_artist(segments_artist(curves.spatial, colour, width))
     for ax in (ax_r, ax_m, ax_fr, ax_fm, ax_d):
         ax.set_xlim(-0.5, w - 0.5)
         ax.set_ylim(h - 0.5, -0.5)
@@ -462,7 +479,7 @@ def plot_csp(
         art = ax_c.imshow(shown, origin="lower", extent=extent, cmap=_csp_colormap(), norm=norm,
                           interpolation="nearest", aspect="auto")
         fig.colorbar(art, ax=ax_c, fraction=0.046, pad=0.04, label="pixels$^2$ per bin (log)")
-    ax_c.add_collection(LineCollection(curves.data, colors=line_color, linewidths=width))
+    ax_c.add_artist(segments_artist(curves.data, line_color, width))
     ax_c.set_xlim(extent[0], extent[1])
     ax_c.set_ylim(extent[2], extent[3])
     ax_c.set_xlabel("reference value")

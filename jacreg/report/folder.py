@@ -12,6 +12,7 @@ import logging
 import os
 import warnings
 import zipfile
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -63,16 +64,42 @@ def write_nodes(path: Path, result: Registration) -> None:
 
 
 def _savez_fast(path: Path, **arrays: np.ndarray) -> None:
-    """:func:`numpy.savez_compressed` at zlib level 1 instead of 6.
+    """:func:`numpy.savez_compressed`, but deflating only the arrays that compress.
 
-    The same ``.npz`` for :func:`numpy.load`; level 6 spent half a second on
-    the float positions of a 256 px run (which barely compress) for a few
-    per cent of size.
+    The same ``.npz`` for :func:`numpy.load` (a zip may mix stored and
+    deflated members). Labels, masks and cycle numbers shrink tenfold at zlib
+    level 1; the float positions of a deformed mesh and the crossings barely
+    shrink (to about 0.87) and cost half a second of zlib at 256 px, so they
+    are stored as they are. :func:`_compresses` decides on a sample.
     """
     with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as npz:
         for name, array in arrays.items():
-            with npz.open(f"{name}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            array = np.asanyarray(array)
+            # a member named by a string takes the archive's compression when opened
+            npz.compression = zipfile.ZIP_DEFLATED if _compresses(array) else zipfile.ZIP_STORED
+            with npz.open(f"{name}.npy", "w", force_zip64=True) as handle:
+                np.lib.format.write_array(handle, array, allow_pickle=False)
+
+
+#: A member is deflated when a sample of it shrinks below this fraction of its size.
+DEFLATE_BELOW = 0.75
+#: Bytes of each of three places (start, middle, end) of an array that make the sample.
+DEFLATE_SAMPLE = 1 << 15
+
+
+def _compresses(array: np.ndarray) -> bool:
+    """Whether zlib (level 1) shrinks ``array`` below :data:`DEFLATE_BELOW` of its size.
+
+    Judged on three slices of its bytes (start, middle, end), so the test costs
+    microseconds whatever the array's size; a small array is always deflated.
+    """
+    data = np.ascontiguousarray(array).reshape(-1).view(np.uint8)
+    if data.size <= 3 * DEFLATE_SAMPLE:
+        return True
+    middle = data.size // 2
+    sample = np.concatenate([data[:DEFLATE_SAMPLE], data[middle:middle + DEFLATE_SAMPLE],
+                             data[-DEFLATE_SAMPLE:]]).tobytes()
+    return len(zlib.compress(sample, 1)) < DEFLATE_BELOW * len(sample)
 
 
 #: The pictures of ``output.pictures: basic`` (besides the data PNGs).

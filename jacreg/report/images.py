@@ -54,8 +54,15 @@ def new_figure(figsize: tuple[float, float], dpi: int = DPI, **options) -> Figur
     return fig
 
 
+#: zlib level of the pictures' PNGs: 1 encodes several times faster than PIL's default 6
+#: (the encoding was a third of a picture's time) for files about a fifth larger.
+PNG_COMPRESS_LEVEL = 1
+
+
 def save_figure(fig: Figure, path: Path) -> None:
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    """Save ``fig`` as a PNG at :data:`DPI`, cropped to its content (a tight bounding box)."""
+    fig.savefig(path, dpi=DPI, bbox_inches="tight",
+                pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
 
 
 # ---------------------------------------------------------------------------
