@@ -216,9 +216,12 @@ def _splat(
     with np.errstate(divide="ignore", invalid="ignore"):
         slope = np.where(dv != 0, du / dv, 0.0)
     start = ua - slope * va
-    left_start = np.where(dv < 0, start, -np.inf)
-    right_start = np.where(dv > 0, start, np.inf)
-    left_slope, right_slope = np.where(dv < 0, slope, 0.0), np.where(dv > 0, slope, 0.0)
+    # one contiguous array per edge: gathering columns of (T, 3) arrays and reducing over
+    # their short axis cost five times as much
+    left = [(np.where(dv[:, k] < 0, start[:, k], -np.inf), np.where(dv[:, k] < 0, slope[:, k], 0.0))
+            for k in range(3)]
+    right = [(np.where(dv[:, k] > 0, start[:, k], np.inf), np.where(dv[:, k] > 0, slope[:, k], 0.0))
+             for k in range(3)]
     # the interior runs: weight and coverage count per row, differenced along the row
     run_weight = np.zeros(bins * (bins + 1))
     run_count = np.zeros(bins * (bins + 1), dtype=np.int64)
@@ -228,8 +231,7 @@ def _splat(
         tri = np.repeat(batch, rows[batch])
         row = r0[tri] + _spans(rows[batch])
         pv = row + 0.5
-        lo = (left_start[tri] + left_slope[tri] * pv[:, None]).max(axis=1)
-        hi = (right_start[tri] + right_slope[tri] * pv[:, None]).min(axis=1)
+        lo, hi = _crossing(left, tri, pv, np.maximum), _crossing(right, tri, pv, np.minimum)
         margin = tol * (1.0 + span_u[tri])
         c0 = np.clip(np.ceil(lo - 0.5 - margin), 0, bins).astype(np.int64)
         c1 = np.clip(np.floor(hi - 0.5 + margin), -1, bins - 1).astype(np.int64)
@@ -270,6 +272,16 @@ def _splat(
     runs = np.cumsum(run_weight.reshape(bins, bins + 1), axis=1)[:, :bins]
     # where no run covers a bin its sum is exactly 0, not the rounding residue of + w - w
     density += np.where(covered, runs, 0.0).ravel()
+
+
+def _crossing(edges: list[tuple[np.ndarray, np.ndarray]], tri: np.ndarray, pv: np.ndarray,
+              pick) -> np.ndarray:
+    """``pick`` (max or min) over the edges of ``start[tri] + slope[tri] * pv``."""
+    out = None
+    for start, slope in edges:
+        value = start[tri] + slope[tri] * pv
+        out = value if out is None else pick(out, value, out=out)
+    return out
 
 
 def _add_runs(run_weight: np.ndarray, run_count: np.ndarray, row: np.ndarray,
