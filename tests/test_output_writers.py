@@ -76,3 +76,42 @@ def test_pictures_are_written_at_the_fast_png_level(tmp_path):
     # zlib's header byte of the first IDAT chunk names the level class: 0x01 = fastest
     idat = data.index(b"IDAT")
     assert data[idat + 4] == 0x78 and data[idat + 5] == 0x01
+
+
+def _line_figure(spill: bool):
+    fig = images.new_figure((2.4, 2))
+    ax = fig.add_subplot()
+    ax.plot(np.sin(np.linspace(0, 6, 50)))
+    ax.set_title("a title")
+    if spill:  # a label beyond the canvas's right edge
+        ax.text(1.4, 0.5, "outside", transform=ax.transAxes)
+    return fig
+
+
+def _read(path):
+    import cv2
+
+    return cv2.imread(str(path), cv2.IMREAD_COLOR).astype(float)
+
+
+def test_save_figure_crops_what_savefig_tight_writes(tmp_path):
+    import cv2
+
+    images.save_figure(_line_figure(False), tmp_path / "ours.png")
+    _line_figure(False).savefig(tmp_path / "tight.png", dpi=images.DPI, bbox_inches="tight",
+                                pad_inches=images.PAD_INCHES)
+    ours, tight = _read(tmp_path / "ours.png"), _read(tmp_path / "tight.png")
+    assert ours.shape == tight.shape
+    # the same picture, up to a sub-pixel shift: equal once blurred by a pixel
+    blurred = [cv2.GaussianBlur(im, (0, 0), 1.0) for im in (ours, tight)]
+    assert np.abs(blurred[0] - blurred[1]).mean() < 2.0
+    assert (ours < 128).any(axis=2).sum() > 500  # the line, the ticks and the title are there
+
+
+def test_save_figure_of_content_beyond_the_canvas_is_savefigs(tmp_path):
+    images.save_figure(_line_figure(True), tmp_path / "ours.png")
+    _line_figure(True).savefig(tmp_path / "tight.png", dpi=images.DPI, bbox_inches="tight",
+                               pad_inches=images.PAD_INCHES)
+    ours, tight = _read(tmp_path / "ours.png"), _read(tmp_path / "tight.png")
+    assert ours.shape == tight.shape and ours.shape[1] > 2.4 * images.DPI  # wider than the canvas
+    np.testing.assert_array_equal(ours, tight)

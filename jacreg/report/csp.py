@@ -40,7 +40,7 @@ from ..core.sampling import image_gradient
 #: Spatial area of one mesh triangle (half a pixel cell).
 TRIANGLE_AREA = 0.5
 _INSIDE_EPS = 1e-9
-_CHUNK = 1 << 20  # (triangle, bin row) entries per vectorised batch
+_CHUNK = 1 << 18  # (triangle, bin row) entries per vectorised batch
 #: Bin centres this close (relative to the triangle's size, in bins) to a triangle's edge
 #: crossing, or rows this close to its lowest or highest vertex, are tested exactly.
 _TIE = 1e-6

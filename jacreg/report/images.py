@@ -59,10 +59,62 @@ def new_figure(figsize: tuple[float, float], dpi: int = DPI, **options) -> Figur
 PNG_COMPRESS_LEVEL = 1
 
 
+#: Margin (inches) around the drawn content of a saved figure (matplotlib's ``pad_inches``).
+PAD_INCHES = 0.1
+
+
 def save_figure(fig: Figure, path: Path) -> None:
-    """Save ``fig`` as a PNG at :data:`DPI`, cropped to its content (a tight bounding box)."""
-    fig.savefig(path, dpi=DPI, bbox_inches="tight",
-                pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
+    """Save ``fig`` as a PNG at :data:`DPI`, cropped to its content (a tight bounding box).
+
+    What ``savefig(bbox_inches='tight')`` writes, drawn once: the figure is
+    drawn on its own canvas and its tight box (plus :data:`PAD_INCHES`, white)
+    cut out. ``savefig`` draws twice, once to measure the box and once to save,
+    and that first pass was a third of a picture's time. The crop may sit up to
+    half a pixel from where ``savefig`` puts the content. When the content
+    reaches beyond the canvas, ``savefig`` draws it again into the box already
+    measured (two draws, as before, and the same pixels).
+    """
+    if fig.dpi != DPI:
+        fig.savefig(path, dpi=DPI, bbox_inches="tight", pad_inches=PAD_INCHES,
+                    pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
+        return
+    fig.canvas.draw()
+    box = fig.get_tightbbox(fig.canvas.get_renderer())
+    crop = _crop(fig, box)
+    if crop is None:
+        fig.savefig(path, dpi=DPI, bbox_inches=box.padded(PAD_INCHES),
+                    pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
+        return
+    bgr = cv2.cvtColor(crop, cv2.COLOR_RGBA2BGR)
+    if not cv2.imwrite(str(path), bgr, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESS_LEVEL]):
+        raise OSError(f"cannot write {path}")
+
+
+def _crop(fig: Figure, box) -> np.ndarray | None:
+    """The drawn canvas of ``fig`` cut to ``box`` (inches) padded; ``None`` if ``box`` spills.
+
+    ``None`` when the content's box reaches outside the canvas by more than
+    half a pixel: a crop would lose what spills over. Padding beyond the
+    canvas is filled with the figure's background colour.
+    """
+    buffer = np.asarray(fig.canvas.buffer_rgba())
+    height, width = buffer.shape[:2]
+    x0, y0, x1, y1 = (value * fig.dpi for value in box.extents)  # display pixels, y up
+    if x0 < -0.5 or y0 < -0.5 or x1 > width + 0.5 or y1 > height + 0.5:
+        return None
+    pad = PAD_INCHES * fig.dpi
+    x0, y0, x1, y1 = x0 - pad, y0 - pad, x1 + pad, y1 + pad
+    # savefig's canvas for the box: int(width) x int(height) pixels, the content shifted by
+    # the box's corner (rows counted from the top: row = box top - y)
+    columns, rows = int(x1 - x0), int(y1 - y0)
+    left, top = int(round(x0)), int(round(height - y1))
+    out = np.empty((rows, columns, 4), dtype=np.uint8)
+    out[...] = np.round(np.asarray(fig.get_facecolor()) * 255).astype(np.uint8)
+    inside_top, inside_left = max(top, 0), max(left, 0)
+    inside_bottom, inside_right = min(top + rows, height), min(left + columns, width)
+    out[inside_top - top:inside_bottom - top, inside_left - left:inside_right - left] = \
+        buffer[inside_top:inside_bottom, inside_left:inside_right]
+    return out
 
 
 # ---------------------------------------------------------------------------
