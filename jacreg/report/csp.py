@@ -40,7 +40,10 @@ from ..core.sampling import image_gradient
 #: Spatial area of one mesh triangle (half a pixel cell).
 TRIANGLE_AREA = 0.5
 _INSIDE_EPS = 1e-9
-_CHUNK = 1 << 22  # candidate bins per vectorised batch
+_CHUNK = 1 << 18  # (triangle, bin row) entries per vectorised batch
+#: Bin centres this close (relative to the triangle's size, in bins) to a triangle's edge
+#: crossing, or rows this close to its lowest or highest vertex, are tested exactly.
+_TIE = 1e-6
 #: Data-domain triangles smaller than this (in bins^2) deposit their mass at the centroid bin.
 _MIN_BIN_AREA = 1.0
 
@@ -182,18 +185,21 @@ def _splat(
     (scanline) rather than per bounding box: each row's candidate columns are
     the span between the row's crossings with the triangle's edges, widened by
     a hair. Only the bins where a tie can occur are tested exactly
-    (barycentric, top-left rule on shared edges): the two end columns of every
-    span, and every column of a triangle's first and last bin row (where a
-    horizontal edge can pass through the bin centres). The columns strictly
-    between the ends of the other rows lie a bin inside the cross-section, so
-    they are added as runs into a per-row difference array (a start and an
-    end per run instead of one entry per bin: the CSP of a 256 px pair
-    covers millions of bins). ``hits[t]`` counts the bins triangle ``t``
-    covered. Triangles must be counter-clockwise.
+    (barycentric, top-left rule on shared edges): the columns whose centre
+    lies within :data:`_TIE` (relative) of a crossing, and every column of a
+    bin row whose centre lies that close to the triangle's lowest or highest
+    vertex (where a horizontal edge can pass through the bin centres). The
+    other columns of a span lie clearly inside the cross-section, so they are
+    added as runs into a per-row difference array (a start and an end per run
+    instead of one entry per bin: the CSP of a 256 px pair covers millions of
+    bins, and testing the two end columns of every row exactly cost seconds).
+    ``hits[t]`` counts the bins triangle ``t`` covered. Triangles must be
+    counter-clockwise.
     """
     tol = 1e-7
-    r0 = np.clip(np.ceil(vs.min(axis=1) - 0.5 - tol), 0, bins).astype(np.int64)
-    r1 = np.clip(np.floor(vs.max(axis=1) - 0.5 + tol), -1, bins - 1).astype(np.int64)
+    low, high = vs.min(axis=1), vs.max(axis=1)
+    r0 = np.clip(np.ceil(low - 0.5 - tol), 0, bins).astype(np.int64)
+    r1 = np.clip(np.floor(high - 0.5 + tol), -1, bins - 1).astype(np.int64)
     rows = np.maximum(r1 - r0 + 1, 0)
     keep = keep[rows[keep] > 0]
     # edge k runs from vertex k+1 to k+2 (opposite vertex k); the shared edge of two
@@ -203,34 +209,55 @@ def _splat(
     ua, va = np.roll(us, -1, axis=1), np.roll(vs, -1, axis=1)  # start vertex of each edge
     owned = (dv > 0) | ((dv == 0) & (du < 0))
     twice_area = np.abs(du[:, 0] * dv[:, 1] - du[:, 1] * dv[:, 0])
-    span_u = np.ptp(us, axis=1)
+    span_u, span_v = np.ptp(us, axis=1), high - low
+    # each edge's line as u = start + slope * v, split into the left edges (dv < 0, whose
+    # crossings bound a row from below) and the right ones (dv > 0); -inf / +inf elsewhere,
+    # so a row's span is [max of the left crossings, min of the right ones]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = np.where(dv != 0, du / dv, 0.0)
+    start = ua - slope * va
+    # one contiguous array per edge: gathering columns of (T, 3) arrays and reducing over
+    # their short axis cost five times as much
+    left = [(np.where(dv[:, k] < 0, start[:, k], -np.inf), np.where(dv[:, k] < 0, slope[:, k], 0.0))
+            for k in range(3)]
+    right = [(np.where(dv[:, k] > 0, start[:, k], np.inf), np.where(dv[:, k] > 0, slope[:, k], 0.0))
+             for k in range(3)]
     # the interior runs: weight and coverage count per row, differenced along the row
     run_weight = np.zeros(bins * (bins + 1))
     run_count = np.zeros(bins * (bins + 1), dtype=np.int64)
-    # batches of whole triangles of about _CHUNK candidates: the two end rows (each at most
-    # the triangle's width) and two per other row, plus the per-row entries
-    for batch in triangle_batches(keep, 2 * span_u[keep] + 3 * rows[keep] + 4, _CHUNK):
+    # batches of whole triangles of about _CHUNK per-row entries
+    for batch in triangle_batches(keep, rows[keep] + 4, _CHUNK):
         # one entry per (triangle, bin row): the columns between the edge crossings
         tri = np.repeat(batch, rows[batch])
         row = r0[tri] + _spans(rows[batch])
         pv = row + 0.5
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cross = ua[tri] + du[tri] * (pv[:, None] - va[tri]) / dv[tri]  # (N, 3)
-        lo = np.where(dv[tri] < 0, cross, -np.inf).max(axis=1)
-        hi = np.where(dv[tri] > 0, cross, np.inf).min(axis=1)
+        lo, hi = _crossing(left, tri, pv, np.maximum), _crossing(right, tri, pv, np.minimum)
         margin = tol * (1.0 + span_u[tri])
         c0 = np.clip(np.ceil(lo - 0.5 - margin), 0, bins).astype(np.int64)
         c1 = np.clip(np.floor(hi - 0.5 + margin), -1, bins - 1).astype(np.int64)
-        cols = np.maximum(c1 - c0 + 1, 0)
-        ends = (row == r0[tri]) | (row == r1[tri])  # a triangle's first or last bin row
-        inner = np.where(ends, 0, np.maximum(cols - 2, 0))  # columns c0 + 1 .. c1 - 1
-        _add_runs(run_weight, run_count, row, c0 + 1, inner, weight[tri], bins)
+        c1 = np.maximum(c1, c0 - 1)
+        # the columns clearly inside: d0 .. d1; the ones in c0 .. c1 beside them are tested
+        tie = _TIE * (1.0 + span_u[tri])
+        d0 = np.clip(np.ceil(lo - 0.5 + tie), c0, c1 + 1).astype(np.int64)
+        d1 = np.clip(np.floor(hi - 0.5 - tie), d0 - 1, c1).astype(np.int64)
+        # a row through (nearly) the lowest or highest vertex: all its columns are tested
+        flat = _TIE * (1.0 + span_v[tri])
+        near = (pv - low[tri] <= flat) | (high[tri] - pv <= flat)
+        d0, d1 = np.where(near, c1 + 1, d0), np.where(near, c1, d1)
+        inner = d1 - d0 + 1
+        _add_runs(run_weight, run_count, row, d0, inner, weight[tri], bins)
         hits += np.bincount(tri, weights=inner, minlength=hits.size).astype(np.int64)
-        # the bins tested exactly: all of an end row, else the span's first and last
-        tested = np.where(ends, cols, np.minimum(cols, 2))
-        step = np.where(ends, 1, np.maximum(cols - 1, 1))
+        # the columns tested exactly: c0 .. d0 - 1 and d1 + 1 .. c1
+        before, after = d0 - c0, c1 - d1
+        tested = before + after
+        some = tested > 0
+        tri, row, c0, d1 = tri[some], row[some], c0[some], d1[some]
+        before, tested = before[some], tested[some]
+        local = _spans(tested)
+        first = np.repeat(before, tested)
+        col = np.where(local < first, np.repeat(c0, tested) + local,
+                       np.repeat(d1 + 1, tested) + local - first)
         tri, row = np.repeat(tri, tested), np.repeat(row, tested)
-        col = np.repeat(c0, tested) + _spans(tested) * np.repeat(step, tested)
         pu, pv = col + 0.5, row + 0.5
         inside = np.ones(tri.size, dtype=bool)
         for k in range(3):
@@ -238,13 +265,23 @@ def _splat(
             lam = du[tri, k] * (pv - va[tri, k]) - dv[tri, k] * (pu - ua[tri, k])
             lam /= twice_area[tri]
             inside &= (lam > _INSIDE_EPS) | ((lam >= -_INSIDE_EPS) & owned[tri, k])
-        tri, flat = tri[inside], row[inside] * bins + col[inside]
-        density += np.bincount(flat, weights=weight[tri], minlength=density.size)
+        tri, flat_bins = tri[inside], row[inside] * bins + col[inside]
+        density += np.bincount(flat_bins, weights=weight[tri], minlength=density.size)
         hits += np.bincount(tri, minlength=hits.size)
     covered = np.cumsum(run_count.reshape(bins, bins + 1), axis=1)[:, :bins] > 0
     runs = np.cumsum(run_weight.reshape(bins, bins + 1), axis=1)[:, :bins]
     # where no run covers a bin its sum is exactly 0, not the rounding residue of + w - w
     density += np.where(covered, runs, 0.0).ravel()
+
+
+def _crossing(edges: list[tuple[np.ndarray, np.ndarray]], tri: np.ndarray, pv: np.ndarray,
+              pick) -> np.ndarray:
+    """``pick`` (max or min) over the edges of ``start[tri] + slope[tri] * pv``."""
+    out = None
+    for start, slope in edges:
+        value = start[tri] + slope[tri] * pv
+        out = value if out is None else pick(out, value, out=out)
+    return out
 
 
 def _add_runs(run_weight: np.ndarray, run_count: np.ndarray, row: np.ndarray,
@@ -366,6 +403,24 @@ def _csp_colormap():
     ).with_extremes(bad="white")
 
 
+def segments_artist(segments: np.ndarray, colour: str, width: float):
+    """Line segments ``(N, 2, 2)`` as one path artist (a move and a line per segment).
+
+    Drawn like a :class:`~matplotlib.collections.LineCollection` of the same
+    segments, width and colour, but as a single path: a collection makes a
+    path object per segment, which for the ~100 000 segments of a 256 px pair
+    cost seconds of the picture's time.
+    """
+    from matplotlib.patches import PathPatch
+    from matplotlib.path import Path as MplPath
+
+    segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 2)
+    codes = np.tile(np.array([MplPath.MOVETO, MplPath.LINETO], dtype=MplPath.code_type),
+                    len(segments))
+    return PathPatch(MplPath(segments.reshape(-1, 2), codes), fill=False, edgecolor=colour,
+                     linewidth=width, capstyle="butt")
+
+
 def plot_csp(
     path: str | Path,
     reference: np.ndarray,
@@ -399,7 +454,6 @@ def plot_csp(
     D. Lehmann, H. Theisel, "Discontinuities in continuous scatter plots",
     IEEE TVCG 16(6), 2010.
     """
-    from matplotlib.collections import LineCollection
     from matplotlib.colors import LogNorm
 
     from .images import SIGN_CMAP, new_figure, save_figure
@@ -424,7 +478,7 @@ def plot_csp(
     ax_d.imshow(classes, cmap=SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
     ax_d.set_title("(f) Jacobian sign: negative red, zero green, positive blue", fontsize=9)
     for ax, colour in ((ax_fr, line_color), (ax_fm, line_color), (ax_d, "#ffdd00")):
-        ax.add_collection(LineCollection(curves.spatial, colors=colour, linewidths=width))
+        ax.add_artist(segments_artist(curves.spatial, colour, width))
     for ax in (ax_r, ax_m, ax_fr, ax_fm, ax_d):
         ax.set_xlim(-0.5, w - 0.5)
         ax.set_ylim(h - 0.5, -0.5)
@@ -437,7 +491,7 @@ def plot_csp(
         art = ax_c.imshow(shown, origin="lower", extent=extent, cmap=_csp_colormap(), norm=norm,
                           interpolation="nearest", aspect="auto")
         fig.colorbar(art, ax=ax_c, fraction=0.046, pad=0.04, label="pixels$^2$ per bin (log)")
-    ax_c.add_collection(LineCollection(curves.data, colors=line_color, linewidths=width))
+    ax_c.add_artist(segments_artist(curves.data, line_color, width))
     ax_c.set_xlim(extent[0], extent[1])
     ax_c.set_ylim(extent[2], extent[3])
     ax_c.set_xlabel("reference value")
