@@ -64,6 +64,7 @@ class CycleSummary:
     stop_reason: str
     optimize_time_s: float
     downsample: int = 1  # factor f of the cycle's mesh (1: a node per pixel)
+    skipped_blurs: list[int] = field(default_factory=list)  # cycles skipped after this one
 
 
 @dataclass

@@ -14,7 +14,7 @@ import functools
 import os
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -65,6 +65,7 @@ class CycleEnd:
     crossings: np.ndarray  # (N, 2) boundary nodes at the cycle's end
     snapshots: list[tuple[int, np.ndarray]]
     downsample: int = 1  # the cycle's mesh had a node per f x f pixels
+    skipped: list[int] = field(default_factory=list)  # blurs of the cycles skipped after it
 
     @property
     def iterations(self) -> int:
@@ -91,6 +92,7 @@ class Stage(enum.Enum):
     CYCLE_START = "cycle start"
     ITERATION_END = "iteration end"
     CYCLE_END = "cycle end"
+    CYCLE_SKIPPED = "cycle skipped"
 
 
 @dataclass(frozen=True)
@@ -202,7 +204,12 @@ def run_schedule(
     positions = None  # node positions on the current level's grid
     ends: list[CycleEnd] = []
     first = None
+    quiet = 0  # consecutive quiet cycles (:func:`quiet_cycle`)
     for index, blur in enumerate(schedule):
+        if quiet >= QUIET_CYCLES and index < len(schedule) - 1:
+            ends[-1].skipped.append(blur)  # the mesh no longer moves: on to the last cycle
+            _reporter(callback, index, len(schedule), blur, 1)(Stage.CYCLE_SKIPPED)
+            continue
         pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
         factor = level_factor(blur, shape, core.multiscale)
         level = level_shape(shape, factor)
@@ -233,6 +240,7 @@ def run_schedule(
             downsample=factor,
         ))
         positions = cycle.positions
+        quiet = quiet + 1 if quiet_cycle(cycle, factor, core.multiscale.skip_quiet) else 0
         if len(ends) > 1:  # only the newest end is needed in memory
             ends[-2].positions = spilled(ends[-2].positions)
         report(Stage.CYCLE_END)
@@ -247,6 +255,26 @@ def run_schedule(
         decomposition_first=first[1], decomposition_last=last,
         preprocessed=pre, fields=fields, nodes=nodes,
     )
+
+
+#: Quiet cycles in a row after which the schedule skips ahead to its last cycle. Two, not
+#: one: on the 32-128 px record pairs skipping after the first quiet cycle lost 0.0027 in the
+#: real set's mean EPE ratio (0.0790 -> 0.0817), after the second 0.0005 (within the noise).
+QUIET_CYCLES = 2
+
+
+def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int) -> bool:
+    """Whether a cycle ended quiet: at full size, by ``no-net-motion``, within ``skip_quiet``.
+
+    Such a cycle's nodes stepped back and forth in place from its first checks on
+    (``stop.net_tol``): the next cycles, a few blur passes sharper, start where it
+    ended and, on a default run, end the same way after as few iterations, each
+    costing a full-size preprocessing and evaluation for no motion. After
+    :data:`QUIET_CYCLES` of them in a row the schedule goes straight to its last
+    cycle (``multiscale.skip_quiet``; 0 = never).
+    """
+    return (skip_quiet > 0 and factor == 1 and cycle.stop_reason == "no-net-motion"
+            and cycle.iterations <= skip_quiet)
 
 
 def _reporter(callback: Callback | None, index: int, cycles: int, blur: int,

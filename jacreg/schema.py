@@ -72,6 +72,12 @@ class MultiscaleConfig(_Section):
         description="Downsample a cycle by f only while its blur sqrt(B/2) spans at least "
         "this many coarse pixels.",
     )
+    skip_quiet: int = Field(
+        12, ge=0, le=1_000_000,
+        description="A full-size cycle that stops by stop.net_tol within this many iterations "
+        "is quiet; after two quiet cycles in a row the schedule skips to its last cycle (the "
+        "skipped blurs listed in metrics.json's cycles as skipped_blurs; 0 = off).",
+    )
 
 
 class RegularizationConfig(_Section):
@@ -183,6 +189,11 @@ class StopConfig(_Section):
         "iterations, per iteration, falls under this (px); unlike tol, nodes stepping back and "
         "forth do not count as moving (0 = off).",
     )
+    net_tol_downsampled: bool = Field(
+        True,
+        description="Apply net_tol (image px) to the cycles on a downsampled mesh too; off, "
+        "they stop by patience or tol only.",
+    )
 
 
 class OutputConfig(_Section):
@@ -253,9 +264,10 @@ PRESETS: dict[str, dict[str, Any]] = {
                              "dt": 0.125, "function": "exponential"},
             "blur": {"count": 32},
         },
-        "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False},
+        "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False,
+                       "skip_quiet": 0},
         "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0,
-                 "net_tol": 0.0},
+                 "net_tol": 0.0, "net_tol_downsampled": False},
         "optimize": {
             "objective": "determinant",
             "step": 0.5,

@@ -181,7 +181,7 @@ def test_downsampled_run_recovers_a_translation_and_reports_full_size(smooth_pai
     for downsampled in (True, False):
         result = jacreg.register(reference, matching, {
             "multiscale.downsample": downsampled, "preprocess.blur.count": 48,
-            "multiscale.step": 8}, ground_truth=truth)
+            "multiscale.step": 8, "multiscale.skip_quiet": 0}, ground_truth=truth)
         outcome[downsampled] = result
     on = outcome[True]
     assert [c["downsample"] for c in on.metrics["cycles"]] == [2, 2, 2, 1, 1, 1, 1]

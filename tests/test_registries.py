@@ -64,7 +64,7 @@ def test_core_settings_carry_every_value_over():
     assert core.step.step == 0.25 and core.step.objective == "determinant"
     assert core.step.regularization.information_unit == "8-bit"
     assert core.stop == StopSettings(patience=10, max_iterations=500, tol=1e-3, stall=0,
-                                     net_tol=0.0)  # the thesis preset pins it off
+                                     net_tol=0.0, net_tol_downsampled=False)  # thesis: off
     assert core.preprocess.perona_malik.conductance_scale == "relative"
     assert core.multiscale.downsample is False
 

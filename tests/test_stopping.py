@@ -93,8 +93,16 @@ def test_the_config_key_and_the_thesis_preset():
 
 
 def test_the_rule_counts_in_full_size_cycles_only():
-    stop = StopSettings(net_tol=0.01)
+    stop = StopSettings(net_tol=0.01, net_tol_downsampled=False)
     assert level_stop(stop, 1).net_tol == 0.01 and level_stop(stop, 4).net_tol == 0.0
+
+
+def test_on_a_downsampled_level_net_tol_is_in_image_pixels():
+    stop = StopSettings(net_tol=0.01)  # net_tol_downsampled by default
+    assert level_stop(stop, 1).net_tol == 0.01
+    assert level_stop(stop, 4).net_tol == pytest.approx(0.0025)  # 0.01 image px in level px
+    assert level_stop(stop, 4).stall == 0
+    assert resolve({"preset": "thesis"}, {}).stop.net_tol_downsampled is False
 
 
 def test_a_registration_records_the_stop_reason():

@@ -85,13 +85,18 @@ def information_scale(config: StepSettings, factor: int) -> float:
 def level_stop(stop: StopSettings, factor: int) -> StopSettings:
     """The stopping rule at a level: ``tol`` is a mean step in image pixels.
 
-    ``stall`` and ``net_tol`` count in full-size cycles only: a downsampled
-    cycle's cost keeps falling slowly through its oscillation, and its iterations
-    are cheap.
+    ``stall`` counts in full-size cycles only: a downsampled cycle's cost keeps
+    falling slowly through its oscillation. ``net_tol`` is a net motion in image
+    pixels, so ``net_tol / f`` on the level, and applies there with
+    ``stop.net_tol_downsampled`` only: without it the downsampled cycles of a
+    default run went on oscillating in place until ``patience`` cost rises (22
+    iterations of every cycle after the first, 101-218 of the first).
     """
     if factor == 1:
         return stop
-    return replace(StopSettings.coerce(stop), tol=stop.tol / factor, stall=0, net_tol=0.0)
+    stop = StopSettings.coerce(stop)
+    net_tol = stop.net_tol / factor if stop.net_tol_downsampled else 0.0
+    return replace(stop, tol=stop.tol / factor, stall=0, net_tol=net_tol)
 
 
 def side_scale(shape: tuple[int, int]) -> float:

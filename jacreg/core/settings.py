@@ -96,6 +96,7 @@ class StopSettings:
     tol: float = 1e-3
     stall: int = 0
     net_tol: float = 0.004
+    net_tol_downsampled: bool = True
 
     @classmethod
     def coerce(cls, source: Any) -> StopSettings:
@@ -156,6 +157,7 @@ class MultiscaleSettings:
     schedule: str | tuple[int, ...] = "linear"
     downsample: bool = True
     downsample_sigma: float = 2.0
+    skip_quiet: int = 12
 
     @classmethod
     def coerce(cls, source: Any) -> MultiscaleSettings:

@@ -72,7 +72,7 @@ def register_jacobian(
         final=final,
         cycle_positions=[c.positions for c in cycles],
         cycles=[CycleSummary(c.blur, c.iterations, c.stop_reason, c.optimize_time_s,
-                             c.downsample)
+                             c.downsample, list(c.skipped))
                 for c in cycles],
         history=history,
         rendering=rendering,

@@ -1,0 +1,88 @@
+"""multiscale.skip_quiet (issue 13): the schedule skips cycles that no longer move.
+
+The driver runs a stand-in solver that ends every cycle by ``no-net-motion``
+after a few iterations (as the full-size cycles of a default run do), so the
+skip is decided by the rule alone; the skipped blurs are reported, never lost.
+"""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from jacreg.config import resolve
+from jacreg.core.optimizer import run_cycle
+from jacreg.schedule import QUIET_CYCLES, Stage, quiet_cycle, run_schedule
+
+SCHEDULE = [12, 8, 6, 4, 2, 0]
+
+
+def _quiet_solver(*args, **kwargs):
+    """``run_cycle`` for 3 iterations, reported as stopped by ``no-net-motion``."""
+    fields, nodes, positions, settings, stop, mode = args
+    cycle = run_cycle(fields, nodes, positions, settings, replace(stop, max_iterations=3),
+                      mode, **kwargs)
+    cycle.stop_reason = "no-net-motion"
+    return cycle
+
+
+def _schedule(smooth_pair, **keys):
+    config = resolve({}, {"multiscale.schedule": SCHEDULE, "multiscale.downsample": False,
+                          "prealign": "none", **keys})
+    events = []
+    outcome = run_schedule(*smooth_pair, config, solver=_quiet_solver, callback=events.append)
+    return outcome, events
+
+
+def test_after_two_quiet_cycles_the_schedule_goes_to_its_last(smooth_pair):
+    outcome, events = _schedule(smooth_pair)
+    assert QUIET_CYCLES == 2
+    assert [c.blur for c in outcome.cycles] == [12, 8, 0]
+    assert [c.skipped for c in outcome.cycles] == [[], [6, 4, 2], []]
+    skipped = [e.blur for e in events if e.stage is Stage.CYCLE_SKIPPED]
+    assert skipped == [6, 4, 2]  # a progress bar still advances over every cycle
+    ends = [e for e in events if e.stage in (Stage.CYCLE_END, Stage.CYCLE_SKIPPED)]
+    assert len(ends) == len(SCHEDULE) and all(e.cycles == len(SCHEDULE) for e in ends)
+    assert outcome.cycles[-1].positions.shape == (32, 32, 2)
+
+
+def test_skip_quiet_zero_runs_every_cycle(smooth_pair):
+    outcome, events = _schedule(smooth_pair, **{"multiscale.skip_quiet": 0})
+    assert [c.blur for c in outcome.cycles] == SCHEDULE
+    assert all(c.skipped == [] for c in outcome.cycles)
+    assert not any(e.stage is Stage.CYCLE_SKIPPED for e in events)
+
+
+def test_a_cycle_is_quiet_only_at_full_size_by_net_motion_and_soon(smooth_pair):
+    outcome, _ = _schedule(smooth_pair, **{"multiscale.skip_quiet": 0})
+    cycle = outcome.cycles[0]  # a CycleEnd has what quiet_cycle reads
+    assert cycle.stop_reason == "no-net-motion" and cycle.iterations == 3
+    assert quiet_cycle(cycle, 1, 12) and quiet_cycle(cycle, 1, 3)
+    assert not quiet_cycle(cycle, 1, 2)  # stopped later than skip_quiet
+    assert not quiet_cycle(cycle, 2, 12)  # a downsampled cycle
+    assert not quiet_cycle(cycle, 1, 0)  # off
+    cycle.stop_reason = "sad-oscillation"
+    assert not quiet_cycle(cycle, 1, 12)
+
+
+def test_the_thesis_preset_pins_the_skip_off():
+    assert resolve({"preset": "thesis"}, {}).multiscale.skip_quiet == 0
+    assert resolve({}, {}).multiscale.skip_quiet == 12
+    with pytest.raises(Exception, match="skip_quiet"):
+        resolve({}, {"multiscale.skip_quiet": -1})
+
+
+def test_metrics_list_the_skipped_blurs(smooth_pair):
+    import jacreg.methods.jacobian as jacobian
+
+    config = resolve({}, {"multiscale.schedule": SCHEDULE, "multiscale.downsample": False,
+                          "prealign": "none"})
+    original = jacobian.run_schedule
+    try:
+        jacobian.run_schedule = lambda *a, **k: original(*a, solver=_quiet_solver, **k)
+        result = jacobian.register_jacobian(*(np.asarray(im) for im in smooth_pair), config)
+    finally:
+        jacobian.run_schedule = original
+    cycles = result.metrics["cycles"]
+    assert [c["blur"] for c in cycles] == [12, 8, 0]
+    assert [c["skipped_blurs"] for c in cycles] == [[], [6, 4, 2], []]
