@@ -36,7 +36,7 @@ from .core.objectives import (
     reference_fields,
 )
 from .core.optimizer import CycleResult, IterationRecord, run_cycle
-from .core.preprocess import blur_pair, diffuse_pair
+from .core.preprocess import diffuse_pair, gaussian_blur
 from .core.pyramid import (
     blur_settings,
     downsample,
@@ -205,12 +205,17 @@ def run_schedule(
     ends: list[CycleEnd] = []
     first = None
     quiet = 0  # consecutive quiet cycles (:func:`quiet_cycle`)
+    apply_to = config.preprocess.blur.apply_to
+    ladders = [BlurLadder(image) if apply_to in ("both", which) else None
+               for image, which in zip(diffused, ("reference", "matching"), strict=True)]
     for index, blur in enumerate(schedule):
         if quiet >= QUIET_CYCLES and index < len(schedule) - 1:
             ends[-1].skipped.append(blur)  # the mesh no longer moves: on to the last cycle
             _reporter(callback, index, len(schedule), blur, 1)(Stage.CYCLE_SKIPPED)
             continue
-        pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
+        later = max(schedule[index + 1:], default=0)  # what the next cycles may still need
+        pre = tuple(image if ladder is None else ladder.blurred(blur, later)
+                    for image, ladder in zip(diffused, ladders, strict=True))
         factor = level_factor(blur, shape, core.multiscale)
         level = level_shape(shape, factor)
         settings = level_settings(cycle_settings(config, blur, shape), factor)
@@ -275,6 +280,41 @@ def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int) -> bool:
     """
     return (skip_quiet > 0 and factor == 1 and cycle.stop_reason == "no-net-motion"
             and cycle.iterations <= skip_quiet)
+
+
+#: Blur passes between the checkpoints a :class:`BlurLadder` keeps.
+LADDER_SPACING = 16
+
+
+class BlurLadder:
+    """One image blurred by ``B`` passes of the 3x3 Gaussian for each cycle, from checkpoints.
+
+    The schedule's blur counts fall (64, 60, ..., 0): blurring each cycle's pair
+    from scratch took 544 passes per image, 10 % of a default 1024 px run. The
+    ladder keeps the image after every :data:`LADDER_SPACING` passes on the way
+    up and starts each count from the highest checkpoint under it (160 passes
+    for that schedule). The passes are the same, so the results are identical to
+    :func:`jacreg.core.preprocess.gaussian_blur`'s. Checkpoints above what the
+    remaining cycles need are dropped, so at the full-size cycles of a default run
+    (blur < 16) only the image itself is kept.
+    """
+
+    def __init__(self, image: np.ndarray) -> None:
+        self.checkpoints = {0: image}
+
+    def blurred(self, count: int, later: int) -> np.ndarray:
+        """The image after ``count`` passes; ``later``: the highest count still to come."""
+        base = max(c for c in self.checkpoints if c <= count)
+        image = self.checkpoints[base]
+        while base + LADDER_SPACING <= count:
+            image = gaussian_blur(image, LADDER_SPACING)
+            base += LADDER_SPACING
+            if base <= later:
+                self.checkpoints[base] = image
+        image = gaussian_blur(image, count - base)  # a new array even when no pass is left
+        for kept in [c for c in self.checkpoints if c > later]:
+            del self.checkpoints[kept]
+        return image
 
 
 def _reporter(callback: Callback | None, index: int, cycles: int, blur: int,

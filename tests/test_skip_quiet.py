@@ -86,3 +86,18 @@ def test_metrics_list_the_skipped_blurs(smooth_pair):
     cycles = result.metrics["cycles"]
     assert [c["blur"] for c in cycles] == [12, 8, 0]
     assert [c["skipped_blurs"] for c in cycles] == [[], [6, 4, 2], []]
+
+
+@pytest.mark.parametrize("counts", [[64, 60, 56, 36, 32, 17, 16, 15, 4, 0], [5, 40, 0, 33, 16]])
+def test_the_blur_ladder_gives_the_passes_of_gaussian_blur(counts):
+    from jacreg.core.preprocess import gaussian_blur
+    from jacreg.schedule import BlurLadder
+
+    image = np.random.default_rng(3).random((12, 10))
+    ladder = BlurLadder(image)
+    for index, count in enumerate(counts):
+        later = max(counts[index + 1:], default=0)
+        got = ladder.blurred(count, later)
+        assert got.dtype == np.float64 and got is not image
+        np.testing.assert_array_equal(got, gaussian_blur(image, count))  # bit for bit
+        assert max(ladder.checkpoints) <= max(later, 0) and 0 in ladder.checkpoints
