@@ -14,7 +14,7 @@ import functools
 import os
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -44,6 +44,7 @@ from .core.pyramid import (
     level_factor,
     level_settings,
     level_shape,
+    level_step_gain,
     level_stop,
     side_settings,
 )
@@ -219,6 +220,8 @@ def run_schedule(
         factor = level_factor(blur, shape, core.multiscale)
         level = level_shape(shape, factor)
         settings = level_settings(cycle_settings(config, blur, shape), factor)
+        if core.multiscale.scale_step:
+            settings = replace(settings, step=settings.step * level_step_gain(shape, factor))
         fields = reference_fields(downsample(pre[0], level), settings,
                                   level_mask(masks[0], level))
         nodes = node_features(downsample(pre[1], level), settings,

@@ -78,6 +78,12 @@ class MultiscaleConfig(_Section):
         "is quiet; after two quiet cycles in a row the schedule skips to its last cycle (the "
         "skipped blurs listed in metrics.json's cycles as skipped_blurs; 0 = off).",
     )
+    scale_step: bool = Field(
+        True,
+        description="On a downsampled cycle of an image over 256 px, grow optimize.step by "
+        "min(shorter side / 256, f), as the blur and the sigmas grow (off: the same step in "
+        "image px at every level).",
+    )
 
 
 class RegularizationConfig(_Section):
@@ -265,7 +271,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "blur": {"count": 32},
         },
         "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False,
-                       "skip_quiet": 0},
+                       "skip_quiet": 0, "scale_step": False},
         "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0,
                  "net_tol": 0.0, "net_tol_downsampled": False},
         "optimize": {

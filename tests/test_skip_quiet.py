@@ -7,6 +7,7 @@ skip is decided by the rule alone; the skipped blurs are reported, never lost.
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -101,3 +102,34 @@ def test_the_blur_ladder_gives_the_passes_of_gaussian_blur(counts):
         assert got.dtype == np.float64 and got is not image
         np.testing.assert_array_equal(got, gaussian_blur(image, count))  # bit for bit
         assert max(ladder.checkpoints) <= max(later, 0) and 0 in ladder.checkpoints
+
+
+def test_the_coarse_step_grows_with_the_image_side_up_to_a_level_pixel():
+    from jacreg.core.pyramid import level_step_gain
+
+    assert level_step_gain((256, 256), 2) == 1.0  # the tuned size: unchanged
+    assert level_step_gain((200, 900), 4) == 1.0  # the shorter side counts
+    assert level_step_gain((1024, 1024), 1) == 1.0  # full-size cycles keep optimize.step
+    assert level_step_gain((1024, 1024), 8) == 4.0
+    assert level_step_gain((2048, 2048), 2) == 2.0  # at most f: one level pixel per unit step
+    assert resolve({}, {}).multiscale.scale_step is True
+    assert resolve({"preset": "thesis"}, {}).multiscale.scale_step is False
+
+
+@pytest.mark.slow  # 0.6 s: a 300 px pair, over the side where the step starts to grow
+def test_the_schedule_hands_the_grown_step_to_the_coarse_cycles():
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.random((300, 300)), (0, 0), 6)
+    steps = {}
+
+    def solver(fields, nodes, positions, settings, stop, mode, **kwargs):
+        steps[positions.shape[0]] = settings.step
+        return run_cycle(fields, nodes, positions, settings, replace(stop, max_iterations=1),
+                         mode, **kwargs)
+
+    for scale in (True, False):
+        config = resolve({}, {"multiscale.schedule": [64, 0], "multiscale.scale_step": scale,
+                              "prealign": "none"})
+        run_schedule(image, image, config, solver=solver)
+        gain = 300 / 256 if scale else 1.0
+        assert steps == {150: pytest.approx(0.25 / 2 * gain), 300: 0.25}

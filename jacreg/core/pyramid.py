@@ -74,6 +74,21 @@ def level_settings(config: StepSettings, factor: int) -> StepSettings:
     return objective_of(config).at_level(config, factor)
 
 
+def level_step_gain(shape: tuple[int, int], factor: int) -> float:
+    """Factor on the step of a cycle downsampled by ``factor``: ``min(side_scale, f)``.
+
+    :func:`level_settings` keeps the step's length in image pixels, so on the
+    coarse meshes of a large image (f = 8 at 1024 px, 16 at 2048) a node moves
+    ``h / f`` of its own spacing per iteration: the first cycle of a default
+    1024 px run ended at its 500 iterations before it had crossed the motion
+    (EPE ratio 0.0138). Grown like the blur and the sigmas (:func:`side_scale`),
+    the step covers the same fraction of the image per iteration at any size
+    (0.0054 in 485 iterations), never more than a level pixel. 1 for images up
+    to :data:`SCALE_SIDE` and for full-size cycles.
+    """
+    return 1.0 if factor == 1 else min(side_scale(shape), float(factor))
+
+
 def information_scale(config: StepSettings, factor: int) -> float:
     """Factor on the information weight ``|gM| / |d|`` at a level of factor ``factor``.
 

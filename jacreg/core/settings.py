@@ -158,6 +158,7 @@ class MultiscaleSettings:
     downsample: bool = True
     downsample_sigma: float = 2.0
     skip_quiet: int = 12
+    scale_step: bool = True
 
     @classmethod
     def coerce(cls, source: Any) -> MultiscaleSettings:
