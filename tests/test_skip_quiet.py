@@ -133,3 +133,19 @@ def test_the_schedule_hands_the_grown_step_to_the_coarse_cycles():
         run_schedule(image, image, config, solver=solver)
         gain = 300 / 256 if scale else 1.0
         assert steps == {150: pytest.approx(0.25 / 2 * gain), 300: 0.25}
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 10, 11, 1024, 1025])
+def test_the_records_median_is_numpys(size):
+    from jacreg.core.optimizer import median_of
+
+    rng = np.random.default_rng(size)
+    for dtype in (np.float32, np.float64):
+        for _ in range(10):
+            values = (rng.standard_normal(size) * rng.random()).astype(dtype)
+            values[rng.random(size) < 0.2] = 0.5  # ties
+            assert median_of(values) == float(np.median(values))
+            assert median_of(values.reshape(1, -1)) == float(np.median(values))
+    with_nan = np.arange(7, dtype=np.float32)
+    with_nan[2] = np.nan
+    assert np.isnan(median_of(with_nan))
