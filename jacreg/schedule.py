@@ -14,7 +14,7 @@ import functools
 import os
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -36,7 +36,7 @@ from .core.objectives import (
     reference_fields,
 )
 from .core.optimizer import CycleResult, IterationRecord, run_cycle
-from .core.preprocess import blur_pair, diffuse_pair
+from .core.preprocess import diffuse_pair, gaussian_blur
 from .core.pyramid import (
     blur_settings,
     downsample,
@@ -44,6 +44,7 @@ from .core.pyramid import (
     level_factor,
     level_settings,
     level_shape,
+    level_step_gain,
     level_stop,
     side_settings,
 )
@@ -65,6 +66,7 @@ class CycleEnd:
     crossings: np.ndarray  # (N, 2) boundary nodes at the cycle's end
     snapshots: list[tuple[int, np.ndarray]]
     downsample: int = 1  # the cycle's mesh had a node per f x f pixels
+    skipped: list[int] = field(default_factory=list)  # blurs of the cycles skipped after it
 
     @property
     def iterations(self) -> int:
@@ -91,6 +93,7 @@ class Stage(enum.Enum):
     CYCLE_START = "cycle start"
     ITERATION_END = "iteration end"
     CYCLE_END = "cycle end"
+    CYCLE_SKIPPED = "cycle skipped"
 
 
 @dataclass(frozen=True)
@@ -202,11 +205,23 @@ def run_schedule(
     positions = None  # node positions on the current level's grid
     ends: list[CycleEnd] = []
     first = None
+    quiet = 0  # consecutive quiet cycles (:func:`quiet_cycle`)
+    apply_to = config.preprocess.blur.apply_to
+    ladders = [BlurLadder(image) if apply_to in ("both", which) else None
+               for image, which in zip(diffused, ("reference", "matching"), strict=True)]
     for index, blur in enumerate(schedule):
-        pre = blur_pair(*diffused, blur, config.preprocess.blur.apply_to)
+        if quiet >= QUIET_CYCLES and index < len(schedule) - 1:
+            ends[-1].skipped.append(blur)  # the mesh no longer moves: on to the last cycle
+            _reporter(callback, index, len(schedule), blur, 1)(Stage.CYCLE_SKIPPED)
+            continue
+        later = max(schedule[index + 1:], default=0)  # what the next cycles may still need
+        pre = tuple(image if ladder is None else ladder.blurred(blur, later)
+                    for image, ladder in zip(diffused, ladders, strict=True))
         factor = level_factor(blur, shape, core.multiscale)
         level = level_shape(shape, factor)
         settings = level_settings(cycle_settings(config, blur, shape), factor)
+        if core.multiscale.scale_step:
+            settings = replace(settings, step=settings.step * level_step_gain(shape, factor))
         fields = reference_fields(downsample(pre[0], level), settings,
                                   level_mask(masks[0], level))
         nodes = node_features(downsample(pre[1], level), settings,
@@ -233,6 +248,7 @@ def run_schedule(
             downsample=factor,
         ))
         positions = cycle.positions
+        quiet = quiet + 1 if quiet_cycle(cycle, factor, core.multiscale.skip_quiet) else 0
         if len(ends) > 1:  # only the newest end is needed in memory
             ends[-2].positions = spilled(ends[-2].positions)
         report(Stage.CYCLE_END)
@@ -247,6 +263,61 @@ def run_schedule(
         decomposition_first=first[1], decomposition_last=last,
         preprocessed=pre, fields=fields, nodes=nodes,
     )
+
+
+#: Quiet cycles in a row after which the schedule skips ahead to its last cycle. Two, not
+#: one: on the 32-128 px record pairs skipping after the first quiet cycle lost 0.0027 in the
+#: real set's mean EPE ratio (0.0790 -> 0.0817), after the second 0.0005 (within the noise).
+QUIET_CYCLES = 2
+
+
+def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int) -> bool:
+    """Whether a cycle ended quiet: at full size, by ``no-net-motion``, within ``skip_quiet``.
+
+    Such a cycle's nodes stepped back and forth in place from its first checks on
+    (``stop.net_tol``): the next cycles, a few blur passes sharper, start where it
+    ended and, on a default run, end the same way after as few iterations, each
+    costing a full-size preprocessing and evaluation for no motion. After
+    :data:`QUIET_CYCLES` of them in a row the schedule goes straight to its last
+    cycle (``multiscale.skip_quiet``; 0 = never).
+    """
+    return (skip_quiet > 0 and factor == 1 and cycle.stop_reason == "no-net-motion"
+            and cycle.iterations <= skip_quiet)
+
+
+#: Blur passes between the checkpoints a :class:`BlurLadder` keeps.
+LADDER_SPACING = 16
+
+
+class BlurLadder:
+    """One image blurred by ``B`` passes of the 3x3 Gaussian for each cycle, from checkpoints.
+
+    The schedule's blur counts fall (64, 60, ..., 0): blurring each cycle's pair
+    from scratch took 544 passes per image, 10 % of a default 1024 px run. The
+    ladder keeps the image after every :data:`LADDER_SPACING` passes on the way
+    up and starts each count from the highest checkpoint under it (160 passes
+    for that schedule). The passes are the same, so the results are identical to
+    :func:`jacreg.core.preprocess.gaussian_blur`'s. Checkpoints above what the
+    remaining cycles need are dropped, so at the full-size cycles of a default run
+    (blur < 16) only the image itself is kept.
+    """
+
+    def __init__(self, image: np.ndarray) -> None:
+        self.checkpoints = {0: image}
+
+    def blurred(self, count: int, later: int) -> np.ndarray:
+        """The image after ``count`` passes; ``later``: the highest count still to come."""
+        base = max(c for c in self.checkpoints if c <= count)
+        image = self.checkpoints[base]
+        while base + LADDER_SPACING <= count:
+            image = gaussian_blur(image, LADDER_SPACING)
+            base += LADDER_SPACING
+            if base <= later:
+                self.checkpoints[base] = image
+        image = gaussian_blur(image, count - base)  # a new array even when no pass is left
+        for kept in [c for c in self.checkpoints if c > later]:
+            del self.checkpoints[kept]
+        return image
 
 
 def _reporter(callback: Callback | None, index: int, cycles: int, blur: int,
