@@ -151,8 +151,9 @@ class OptimizeConfig(_Section):
         "auto",
         description="Intensity term weighted by intensity_weight: SSD (R(p) - M_k)^2, local "
         "NCC^2 (ANTs CC) or mutual information (Mattes); ncc and mi work across modalities. "
-        "auto: ssd when the pair has one contrast (intensity distributions alike), else the "
-        "intensity term off with ngf-relative, damping 0.2 (metrics: similarity_used).",
+        "auto: ssd when the pair has one contrast (intensity distributions alike), else "
+        "mi at weight 0.03 (not ssd) with ngf-relative, damping 0.2 and percentile steps "
+        "(P50, h 0.4) (metrics: similarity_used).",
     )
     ncc_radius: int = Field(2, ge=1, le=50, description="Window radius (px) of similarity: ncc.")
     mi_bins: int = Field(16, ge=4, le=256, description="Histogram bins per image (similarity mi).")

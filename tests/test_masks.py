@@ -342,4 +342,4 @@ def test_similarity_auto_judges_the_inside_of_the_masks():
     masked = _register(junk_ref, junk_mat, QUICK, reference_mask=DISK, matching_mask=DISK)
     plain = _register(junk_ref, junk_mat, QUICK)
     assert masked.metrics["similarity_used"] == "ssd"  # one contrast inside
-    assert plain.metrics["similarity_used"] == "none"  # the opposite-phase stripes outside
+    assert plain.metrics["similarity_used"] == "mi"  # the opposite-phase stripes outside

@@ -139,5 +139,5 @@ def test_an_inverted_32px_pair_registers_with_percentile_steps():
     reference, matching, truth = _sample(32, "phantom_rot10_inverted")
     config = {"optimize": {"step_scale": "percentile"}}  # auto goes intensity-free here
     result = jacreg.register(reference, matching, config, ground_truth=truth)
-    assert result.metrics["similarity_used"] == "none"
+    assert result.metrics["similarity_used"] == "mi"
     assert result.metrics["epe_ratio"] < 0.5

@@ -18,8 +18,9 @@ node the wrong way. ``auto`` decides from the pair itself, before the run:
   that an image whose histogram is symmetric, inverted, is not taken for itself.
 
 The SSD term is used when the mismatch is below :data:`MISMATCH_LIMIT` and the
-correlation positive; otherwise the intensity term is switched off and the
-gradient-structure objective, which is contrast-invariant, registers alone.
+correlation positive; otherwise the SSD term gives way to :data:`INTENSITY_FREE`:
+the contrast-invariant gradient-structure objective with a light mutual-information
+term (contrast-independent too) and steps scaled by the cost gradient's strength.
 """
 
 from __future__ import annotations
@@ -131,12 +132,21 @@ def check_modality(reference: np.ndarray, matching: np.ndarray,
 
 
 #: ``optimize`` keys that ``similarity: auto`` sets on a pair of different contrasts: the
-#: intensity term off, and the contrast-invariant NGF (``eps`` relative to each image's
-#: mean gradient norm) with the damping measured best without it (README, multi-modal).
+#: SSD term replaced by a light mutual-information term (MI depends on no contrast, and
+#: tells the true positions apart where the NGF cost alone barely does), the
+#: contrast-invariant NGF (``eps`` relative to each image's mean gradient norm) with the
+#: damping measured best for it, and steps that follow the cost gradient's strength (a
+#: node's step ``h min(|grad c_k| / P50, 1)``, so that the weight sets the terms' balance
+#: instead of only the direction). Measured on the 23 multi-modal pairs (README,
+#: multi-modal): mean EPE ratio 0.501 -> 0.423, pairs above 0.5 11 -> 9, none new.
 INTENSITY_FREE: dict[str, object] = {
-    "intensity_weight": 0.0,
+    "similarity": "mi",
+    "intensity_weight": 0.03,
     "objective": "ngf-relative",
     "damping": 0.2,
+    "step_scale": "percentile",
+    "step_percentile": 50.0,
+    "step": 0.4,
 }
 
 
