@@ -73,7 +73,7 @@ def test_the_defaults_register_an_inverted_pair(size):
     """The defaults (auto) on an inverted pair: the intensity term off, EPE ratio < 0.5."""
     reference, matching, field = _sample(size, "photo_translation")
     result = jacreg.register(reference, 1.0 - matching, QUICK, ground_truth=field)
-    assert result.metrics["similarity_used"] == "mi"  # auto's INTENSITY_FREE
+    assert result.metrics["similarity_used"] == "mi"  # auto's TWO_CONTRASTS
     assert result.metrics["intensity_mismatch"] > MISMATCH_LIMIT
     assert result.metrics["epe_ratio"] < 0.5
     assert result.metrics["diverged"] is False
@@ -99,22 +99,22 @@ def test_the_choice_is_made_on_the_prealigned_pair_and_reported():
 
 def test_auto_sets_exactly_the_intensity_free_keys_on_a_pair_of_two_contrasts():
     """Valid optimize keys (model_copy does not validate), set there and nowhere else."""
-    from jacreg.core.modality import INTENSITY_FREE
+    from jacreg.core.modality import TWO_CONTRASTS
     from jacreg.methods import as_config
     from jacreg.methods.jacobian import resolve_similarity
     from jacreg.schema import OptimizeConfig
 
     config = as_config({})
-    assert set(INTENSITY_FREE) <= set(OptimizeConfig.model_fields)
+    assert set(TWO_CONTRASTS) <= set(OptimizeConfig.model_fields)
     reference, matching, _ = _sample(32, "elastic_inverted")
     chosen, check = resolve_similarity(reference, matching, config)
     assert not check.same_contrast
     values = chosen.optimize.model_dump()
     OptimizeConfig.model_validate(values)
-    assert {key: values[key] for key in INTENSITY_FREE} == INTENSITY_FREE
+    assert {key: values[key] for key in TWO_CONTRASTS} == TWO_CONTRASTS
     default = config.optimize.model_dump()
-    assert {k: v for k, v in values.items() if k not in INTENSITY_FREE} == {
-        k: v for k, v in default.items() if k not in INTENSITY_FREE}
+    assert {k: v for k, v in values.items() if k not in TWO_CONTRASTS} == {
+        k: v for k, v in default.items() if k not in TWO_CONTRASTS}
     assert chosen.preprocess == config.preprocess and chosen.multiscale == config.multiscale
     reference, matching, _ = _sample(32, "elastic")
     mono, _ = resolve_similarity(reference, matching, config)

@@ -18,7 +18,7 @@ node the wrong way. ``auto`` decides from the pair itself, before the run:
   that an image whose histogram is symmetric, inverted, is not taken for itself.
 
 The SSD term is used when the mismatch is below :data:`MISMATCH_LIMIT` and the
-correlation positive; otherwise the SSD term gives way to :data:`INTENSITY_FREE`:
+correlation positive; otherwise the SSD term gives way to :data:`TWO_CONTRASTS`:
 the contrast-invariant gradient-structure objective with a light mutual-information
 term (contrast-independent too) and steps scaled by the cost gradient's strength.
 """
@@ -139,7 +139,7 @@ def check_modality(reference: np.ndarray, matching: np.ndarray,
 #: node's step ``h min(|grad c_k| / P50, 1)``, so that the weight sets the terms' balance
 #: instead of only the direction). Measured on the 23 multi-modal pairs (README,
 #: multi-modal): mean EPE ratio 0.501 -> 0.423, pairs above 0.5 11 -> 9, none new.
-INTENSITY_FREE: dict[str, object] = {
+TWO_CONTRASTS: dict[str, object] = {
     "similarity": "mi",
     "intensity_weight": 0.03,
     "objective": "ngf-relative",

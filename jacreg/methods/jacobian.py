@@ -12,7 +12,7 @@ import numpy as np
 
 from ..config import OptimizeConfig, RunConfig
 from ..core.mesh import identity_positions, render
-from ..core.modality import INTENSITY_FREE, ModalityCheck, check_modality
+from ..core.modality import TWO_CONTRASTS, ModalityCheck, check_modality
 from ..core.objectives import evaluate
 from ..result import CycleSummary, Registration, compute_metrics, history_row
 from ..schedule import Callback, CycleEnd, ScheduleOutcome, run_schedule
@@ -105,9 +105,10 @@ def resolve_similarity(reference: np.ndarray, matching: np.ndarray, config: RunC
     """``config`` with ``optimize.similarity: auto`` decided for this pair.
 
     On a pair of one contrast (:class:`jacreg.core.modality.ModalityCheck`) auto is
-    the SSD term with the configured weight; otherwise the intensity term is
-    switched off and the objective set as :data:`jacreg.core.modality.INTENSITY_FREE`
-    says. Other values of ``similarity`` come back unchanged (check None). With masks
+    the SSD term with the configured weight; otherwise the optimize keys of
+    :data:`jacreg.core.modality.TWO_CONTRASTS` replace the configured ones (a light
+    mutual-information term on the NGF cost, percentile-scaled steps). Other values
+    of ``similarity`` come back unchanged (check None). With masks
     only the pixels inside them are judged.
     """
     if config.optimize.similarity != "auto":
@@ -115,7 +116,7 @@ def resolve_similarity(reference: np.ndarray, matching: np.ndarray, config: RunC
     check = check_modality(reference, matching, reference_mask, matching_mask)
     update: dict = {"similarity": "ssd"}
     if not check.same_contrast:
-        update.update(INTENSITY_FREE)
+        update.update(TWO_CONTRASTS)
     optimize = config.optimize.model_copy(update=update)
     return config.model_copy(update={"optimize": optimize}), check
 
