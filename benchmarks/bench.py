@@ -81,7 +81,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "default local-rigid": {"mode": "local-rigid"},
     "default local-non-rigid": {"mode": "local-non-rigid"},
     "default, determinant cost": {"optimize.objective": "determinant"},
-    "default, no intensity term": {"optimize.intensity_weight": 0.0},
+    # ssd pinned: under similarity auto, a pair of two contrasts would get auto's mi term
+    "default, no intensity term": {"optimize.similarity": "ssd", "optimize.intensity_weight": 0.0},
+    # the gradient-structure cost alone, as auto ran it on two contrasts before its mi term
+    "default, ngf-relative alone": {"optimize.similarity": "ssd", "optimize.intensity_weight": 0.0,
+                                    "optimize.objective": "ngf-relative", "optimize.damping": 0.2},
     "default, fixed sigma": {"optimize.regularization.scale_with_blur": False},
     "default, single scale": {"multiscale.enabled": False},
     "default, full-size cycles": {"multiscale.downsample": False},

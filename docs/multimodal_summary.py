@@ -3,10 +3,11 @@
 Reads ``benchmarks/quality.csv`` (written by ``make bench``) and
 ``samples/manifest.json`` and prints one Markdown table: the mean EPE ratio of
 each method per kind of pair (the contrast of the matching image) and size,
-then the means over the multi-modal and the mono-modal pairs of record. Nothing
+then the means over the multi-modal and the mono-modal pairs of record; with
+``--times`` also each method's mean wall time per multi-modal pair by size. Nothing
 is measured here; run ``make bench`` first, then::
 
-    python docs/multimodal_summary.py
+    python docs/multimodal_summary.py [--times]
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COLUMNS = {
     "default": "defaults",
     "default, no intensity term": "defaults, intensity term off",
+    "default, ngf-relative alone": "`ngf-relative` alone",
     "default, similarity mi": "`similarity: mi`",
     "default, similarity ncc": "`similarity: ncc`",
     "simpleitk-demons": "SimpleITK demons",
@@ -86,6 +88,27 @@ def table(rows: list[dict[str, str]], modality: dict[tuple[int, str], str],
     return lines
 
 
+def time_table(rows: list[dict[str, str]], modality: dict[tuple[int, str], str]) -> list[str]:
+    """Markdown lines: mean wall time (s) per run of each method on the multi-modal pairs, by size.
+
+    The bench runs two at a time on 2 cores with one OpenCV / SimpleITK thread each, so the
+    seconds compare methods within one run of the bench, not across machines.
+    """
+    times: dict[tuple[int, str], list[float]] = defaultdict(list)
+    for row in rows:
+        key = (int(row["size"]), row["pair"])
+        if row["variant"] in COLUMNS and modality.get(key) == "multi":
+            times[(key[0], row["variant"])].append(float(row["wall_time_s"]))
+    sizes = sorted({size for size, _ in times})
+    lines = ["| px | " + " | ".join(COLUMNS.values()) + " |",
+             "| ---: |" + " ---: |" * len(COLUMNS)]
+    for size in sizes:
+        cells = [times.get((size, v)) for v in COLUMNS]
+        lines.append(f"| {size} | " + " | ".join(
+            "–" if not c else f"{np.mean(c):.2f} s" for c in cells) + " |")
+    return lines
+
+
 def _cell(values: list[float] | None, worst: bool = False) -> str:
     if not values:
         return "–"
@@ -98,8 +121,11 @@ def main() -> int:
     from bench import RECORD_PAIRS  # the bench's own list of the mono-modal pairs of record
 
     rows = load_rows(ROOT / "benchmarks" / "quality.csv")
-    print("\n".join(table(rows, modality_of(ROOT / "samples" / "manifest.json"),
-                          tuple(RECORD_PAIRS))))
+    modality = modality_of(ROOT / "samples" / "manifest.json")
+    lines = table(rows, modality, tuple(RECORD_PAIRS))
+    if "--times" in sys.argv[1:]:
+        lines += ["", *time_table(rows, modality)]
+    print("\n".join(lines))
     return 0
 
 
