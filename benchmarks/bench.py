@@ -82,7 +82,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "default local-non-rigid": {"mode": "local-non-rigid"},
     "default, determinant cost": {"optimize.objective": "determinant"},
     # ssd pinned: under similarity auto, a pair of two contrasts would get auto's mi term
-    "default, no intensity term": {"optimize.similarity": "ssd", "optimize.intensity_weight": 0.0},
+    "default, no intensity term (ssd pinned)": {"optimize.similarity": "ssd",
+                                                "optimize.intensity_weight": 0.0},
     # the gradient-structure cost alone, as auto ran it on two contrasts before its mi term
     "default, ngf-relative alone": {"optimize.similarity": "ssd", "optimize.intensity_weight": 0.0,
                                     "optimize.objective": "ngf-relative", "optimize.damping": 0.2},
@@ -704,7 +705,8 @@ def startup_times() -> dict[str, float]:
 
     The kernel run registers a 256 px pair with ``JACREG_KERNELS=1`` and one
     iteration per cycle; cold uses an empty ``NUMBA_CACHE_DIR`` (every kernel it
-    uses is compiled), warm the same folder again (loaded from the cache).
+    uses is compiled), warm the same folder again (loaded from the cache); and the
+    loading alone (:func:`_kernel_loading_seconds`).
     """
     python = sys.executable
     run = ("import numpy as np, jacreg; y, x = np.mgrid[0:256, 0:256]; "
@@ -717,9 +719,25 @@ def startup_times() -> dict[str, float]:
         env = {"JACREG_KERNELS": "1", "NUMBA_CACHE_DIR": cache}
         figures["kernel run, cold"] = _command_seconds([python, "-c", run], env)
         figures["kernel run, warm"] = _command_seconds([python, "-c", run], env)
+        figures["kernel loading, warm"] = _kernel_loading_seconds(run, env)
     for name, value in figures.items():
         log(f"start-up {name}: {value:.2f} s")
     return figures
+
+
+def _kernel_loading_seconds(run: str, env: dict[str, str]) -> float:
+    """What loading the cached kernels costs a fresh process: its first run minus its second.
+
+    Both runs are the same registration in one process (``run``, the cache warm): the
+    first also imports numba and loads every kernel it calls from the cache, the second
+    finds them loaded, so the difference is the loading alone, whatever the kernels save.
+    """
+    timed = (f"import time; t0 = time.perf_counter(); {run}; t1 = time.perf_counter(); "
+             f"{run.split('; ', 1)[1]}; t2 = time.perf_counter(); "
+             "print((t1 - t0) - (t2 - t1))")
+    done = subprocess.run([sys.executable, "-c", timed], check=True, capture_output=True,
+                          text=True, cwd=ROOT, env={**os.environ, **env})
+    return max(0.0, float(done.stdout.strip().splitlines()[-1]))
 
 
 def scaling_section(data: dict[str, Any]) -> list[str]:
@@ -759,7 +777,9 @@ def scaling_section(data: dict[str, Any]) -> list[str]:
         lines += ["", "### Start-up", "",
                   "Fresh processes: the import alone; a 256 px run of one iteration per cycle "
                   "on the numpy path; the same with `JACREG_KERNELS=1`, cold (an empty "
-                  "`NUMBA_CACHE_DIR`: compilation included) and warm (the cache filled).", ""]
+                  "`NUMBA_CACHE_DIR`: compilation included) and warm (the cache filled); "
+                  "kernel loading is a warm process's first kernel run minus its second, "
+                  "in that process.", ""]
         lines += table(["process", "wall s"],
                        [[name, f"{value:.2f}"] for name, value in startup.items()])
     return lines + [""]
@@ -878,11 +898,11 @@ def _whole_command(data):
 
 
 def _warm_startup(data):
-    """Import plus kernel loading: the import, and what a warm kernel run adds to the numpy run."""
+    """Import plus kernel loading (a warm process's first kernel run minus its second)."""
     times = data.get("startup")
-    if not times:
+    if not times or "kernel loading, warm" not in times:
         return None
-    loading = max(0.0, times["kernel run, warm"] - times["numpy-path run"])
+    loading = times["kernel loading, warm"]
     value = times["import jacreg"] + loading
     return value, (f"{value:.2f} s (import {times['import jacreg']:.2f} s + kernel loading "
                    f"{loading:.2f} s; cold run {times['kernel run, cold']:.1f} s)")

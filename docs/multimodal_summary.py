@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: Bench variant -> column heading.
 COLUMNS = {
     "default": "defaults",
-    "default, no intensity term": "defaults, intensity term off",
+    "default, no intensity term (ssd pinned)": "defaults, intensity term off",
     "default, ngf-relative alone": "`ngf-relative` alone",
     "default, similarity mi": "`similarity: mi`",
     "default, similarity ncc": "`similarity: ncc`",

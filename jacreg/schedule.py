@@ -212,7 +212,8 @@ def run_schedule(
     for index, blur in enumerate(schedule):
         if quiet >= QUIET_CYCLES and index < len(schedule) - 1:
             ends[-1].skipped.append(blur)  # the mesh no longer moves: on to the last cycle
-            _reporter(callback, index, len(schedule), blur, 1)(Stage.CYCLE_SKIPPED)
+            factor = level_factor(blur, shape, core.multiscale)  # the level it would have had
+            _reporter(callback, index, len(schedule), blur, factor)(Stage.CYCLE_SKIPPED)
             continue
         later = max(schedule[index + 1:], default=0)  # what the next cycles may still need
         pre = tuple(image if ladder is None else ladder.blurred(blur, later)

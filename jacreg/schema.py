@@ -191,8 +191,8 @@ class OptimizeConfig(_Section):
     cost_gradient: Literal["analytic", "difference"] = Field(
         "analytic",
         description="The cost's gradient: analytic, or central differences of the sampled cost "
-        "at +-0.5 px (the SSD term or none: similarity ncc and mi keep the analytic one; the "
-        "numpy path, not the kernels).",
+        "at +-0.5 px of the cycle's mesh (the SSD term or none: similarity ncc and mi keep the "
+        "analytic one; the numpy path, not the kernels).",
     )
 
 
@@ -208,9 +208,10 @@ class StopConfig(_Section):
     )
     net_tol: float = Field(
         0.004, ge=0, le=1e3,
-        description="Stop a full-size cycle when the nodes' mean net motion over the last 6 "
-        "iterations, per iteration, falls under this (px); unlike tol, nodes stepping back and "
-        "forth do not count as moving (0 = off).",
+        description="Stop a cycle when the nodes' mean net motion over the last 6 iterations, "
+        "per iteration, falls under this (px; the downsampled cycles too with "
+        "net_tol_downsampled); unlike tol, nodes stepping back and forth do not count as "
+        "moving (0 = off).",
     )
     net_tol_downsampled: bool = Field(
         True,
@@ -307,6 +308,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "max_displacement": 0.0,
             "integrator": "rk4",
             "step_scale": "unit",
+            "step_percentile": 99.0,
             "cost_gradient": "analytic",
             "regularization": {
                 "kind": "neighbour-average",

@@ -70,7 +70,7 @@ def test_a_symmetric_histogram_inverted_is_not_taken_for_the_same_contrast():
 
 @pytest.mark.parametrize("size", [32, 64])
 def test_the_defaults_register_an_inverted_pair(size):
-    """The defaults (auto) on an inverted pair: the intensity term off, EPE ratio < 0.5."""
+    """The defaults (auto) on an inverted pair: auto's two-contrast setting, EPE ratio < 0.5."""
     reference, matching, field = _sample(size, "photo_translation")
     result = jacreg.register(reference, 1.0 - matching, QUICK, ground_truth=field)
     assert result.metrics["similarity_used"] == "mi"  # auto's TWO_CONTRASTS

@@ -26,8 +26,9 @@ from jacreg.core.settings import StepSettings
 SAMPLES = Path(__file__).parents[1] / "samples"
 ENTRIES = [e for e in json.loads((SAMPLES / "manifest.json").read_text()) if e.get("field")]
 
-#: The intensity-free settings that ``similarity: auto`` picks for a pair of two contrasts.
-INTENSITY_FREE = {"similarity": "ssd", "intensity_weight": 0.0, "objective": "ngf-relative",
+#: The gradient-structure cost alone (``similarity: auto``'s choice for two contrasts before
+#: its mi term): the settings the step options are measured against here.
+NGF_ALONE = {"similarity": "ssd", "intensity_weight": 0.0, "objective": "ngf-relative",
                   "damping": 0.2}
 
 
@@ -78,7 +79,7 @@ def test_the_percentile_is_taken_over_the_moving_nodes_only():
 
 
 def _evaluation(reference, matching, **keys):
-    config = StepSettings(**{**INTENSITY_FREE, **keys})
+    config = StepSettings(**{**NGF_ALONE, **keys})
     fields = reference_fields(reference.astype(np.float32), config)
     nodes = node_features(matching.astype(np.float32), config)
     positions = identity_positions(reference.shape) + np.float32(0.3)
@@ -137,7 +138,22 @@ def test_the_keys_are_config_keys_and_the_thesis_pins_unit_steps():
 @pytest.mark.slow
 def test_an_inverted_32px_pair_registers_with_percentile_steps():
     reference, matching, truth = _sample(32, "phantom_rot10_inverted")
-    config = {"optimize": {"step_scale": "percentile"}}  # auto goes intensity-free here
+    # the option itself on the NGF cost alone (under auto, its TWO_CONTRASTS would set it)
+    config = {"optimize": {**NGF_ALONE, "step_scale": "percentile"}}
     result = jacreg.register(reference, matching, config, ground_truth=truth)
-    assert result.metrics["similarity_used"] == "mi"
+    assert result.metrics["similarity_used"] == "none"
     assert result.metrics["epe_ratio"] < 0.5
+
+
+def test_the_difference_gradient_exerts_no_force_outside_a_reference_mask():
+    # outside the mask the reference reads no gradient (s = 0) but keeps its filled-in
+    # intensity, so a difference of the SSD cost there would push; the analytic one does not
+    reference, matching, _ = _sample(32, "elastic")
+    inside = np.zeros(reference.shape, bool)
+    inside[:, :16] = True
+    config = StepSettings(intensity_weight=30000.0, cost_gradient="difference")
+    fields = reference_fields(reference, config, inside)
+    nodes = node_features(matching, config)
+    result = evaluate(fields, nodes, identity_positions(reference.shape), config)
+    assert np.all(result.direction[:, 17:] == 0.0)  # both samples at +-0.5 px read outside
+    assert np.count_nonzero(result.direction[:, :15].any(axis=-1)) > 100

@@ -441,8 +441,14 @@ DIFFERENCE_HALF_STEP = np.float32(0.5)
 
 
 def _sampled_cost(fields: ReferenceFields, nodes: NodeFeatures, rows: slice,
-                  positions: np.ndarray, config: StepSettings) -> np.ndarray:
-    """Each node's cost at ``positions`` (objective + the inline SSD term), nothing else."""
+                  positions: np.ndarray, config: StepSettings
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Each node's cost at ``positions`` (objective + the inline SSD term), nothing else.
+
+    Also whether each position reads the reference (``s > 0``): outside a reference
+    mask (:func:`jacreg.core.masks.restrict_reference`) and, with ``outside: zero``,
+    beyond the image, every channel but the kept intensity reads 0.
+    """
     values = sample(fields.values, positions, config.outside)
     gradient = values.view(np.complex64)[..., 0]
     objective = objective_of(config)
@@ -454,7 +460,7 @@ def _sampled_cost(fields: ReferenceFields, nodes: NodeFeatures, rows: slice,
     if config.intensity_weight > 0:
         residual = np.subtract(values[..., 2], nodes.value[rows])
         cost += np.float32(config.intensity_weight) * residual * residual
-    return cost
+    return cost, values[..., 3] > 0
 
 
 def _difference_gradient(fields: ReferenceFields, nodes: NodeFeatures, rows: slice,
@@ -465,15 +471,21 @@ def _difference_gradient(fields: ReferenceFields, nodes: NodeFeatures, rows: sli
     than its derivative at the point, which on noisy or aliased pairs is smoother
     (issue 14's dense sketch). Four more samplings of the reference per evaluation;
     with ``similarity: ncc | mi`` (whose terms need their states' gradients) the
-    analytic gradient stays.
+    analytic gradient stays. The spacing is in pixels of the cycle's mesh (``f`` image
+    pixels on a level downsampled by ``f``). A slope is 0 wherever either sample reads
+    no reference (``s = 0``: outside a reference mask, or beyond the image with
+    ``outside: zero``), as the analytic gradient is there: the cost's jump at such an
+    edge is no force.
     """
     offsets = ((DIFFERENCE_HALF_STEP, 0.0), (0.0, DIFFERENCE_HALF_STEP))
     slopes = []
     for dx, dy in offsets:
         shift = np.array([dx, dy], np.float32)
-        ahead = _sampled_cost(fields, nodes, rows, positions + shift, config)
-        behind = _sampled_cost(fields, nodes, rows, positions - shift, config)
-        slopes.append(np.subtract(ahead, behind, out=ahead))  # / (2 * 0.5 px)
+        ahead, ahead_reads = _sampled_cost(fields, nodes, rows, positions + shift, config)
+        behind, behind_reads = _sampled_cost(fields, nodes, rows, positions - shift, config)
+        slope = np.subtract(ahead, behind, out=ahead)  # / (2 * 0.5 px)
+        slope[~(ahead_reads & behind_reads)] = 0.0
+        slopes.append(slope)
     return (slopes[0] + np.complex64(1j) * slopes[1]).astype(np.complex64)
 
 
