@@ -99,7 +99,7 @@ def test_the_choice_is_made_on_the_prealigned_pair_and_reported():
 
 def test_auto_sets_exactly_the_intensity_free_keys_on_a_pair_of_two_contrasts():
     """Valid optimize keys (model_copy does not validate), set there and nowhere else."""
-    from jacreg.core.modality import TWO_CONTRASTS
+    from jacreg.core.modality import TWO_CONTRASTS, TWO_CONTRASTS_BLUR
     from jacreg.methods import as_config
     from jacreg.methods.jacobian import resolve_similarity
     from jacreg.schema import OptimizeConfig
@@ -115,10 +115,28 @@ def test_auto_sets_exactly_the_intensity_free_keys_on_a_pair_of_two_contrasts():
     default = config.optimize.model_dump()
     assert {k: v for k, v in values.items() if k not in TWO_CONTRASTS} == {
         k: v for k, v in default.items() if k not in TWO_CONTRASTS}
-    assert chosen.preprocess == config.preprocess and chosen.multiscale == config.multiscale
+    # besides the optimize keys only the blur count, which the config left unset
+    assert chosen.preprocess.blur.count == TWO_CONTRASTS_BLUR != config.preprocess.blur.count
+    assert chosen.preprocess.model_dump() == {
+        **config.preprocess.model_dump(),
+        "blur": {**config.preprocess.blur.model_dump(), "count": TWO_CONTRASTS_BLUR}}
+    assert chosen.multiscale == config.multiscale
     reference, matching, _ = _sample(32, "elastic")
     mono, _ = resolve_similarity(reference, matching, config)
     assert mono.optimize.model_dump() == {**default, "similarity": "ssd"}
+    assert mono.preprocess == config.preprocess
+
+
+def test_auto_keeps_a_blur_count_that_the_config_sets():
+    from jacreg.methods import as_config
+    from jacreg.methods.jacobian import resolve_similarity
+
+    reference, matching, _ = _sample(32, "elastic_inverted")
+    for count in (64, 40):  # the default value set explicitly stays too
+        config = as_config({"preprocess": {"blur": {"count": count}}})
+        chosen, check = resolve_similarity(reference, matching, config)
+        assert not check.same_contrast and chosen.optimize.similarity == "mi"
+        assert chosen.preprocess.blur.count == count
 
 
 @pytest.mark.slow

@@ -150,6 +150,14 @@ TWO_CONTRASTS: dict[str, object] = {
 }
 
 
+#: ``preprocess.blur.count`` of a pair of two contrasts when the config leaves it unset. The
+#: schedule's most blurred cycles are where a contrast change misleads the MI term most (the
+#: two-stain pair's error was made at blur 64 and never recovered). With the setting above,
+#: 23 bundled multi-modal pairs: mean EPE ratio 0.423 (64) -> 0.379 (16), none newly above
+#: 0.5; 36 large-motion ones (``samples/prealign`` remapped: 25-45 degree rotations and
+#: scales, inverted / non-monotone / T2-like): 0.269 -> 0.213, worst 1.78 -> 1.07.
+TWO_CONTRASTS_BLUR = 16
+
 #: Blur (px) of both images before :func:`edge_alignment` (noise and aliasing weigh less).
 ALIGNMENT_SIGMA = 1.0
 

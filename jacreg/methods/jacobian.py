@@ -12,7 +12,7 @@ import numpy as np
 
 from ..config import OptimizeConfig, RunConfig
 from ..core.mesh import identity_positions, render
-from ..core.modality import TWO_CONTRASTS, ModalityCheck, check_modality
+from ..core.modality import TWO_CONTRASTS, TWO_CONTRASTS_BLUR, ModalityCheck, check_modality
 from ..core.objectives import evaluate
 from ..result import CycleSummary, Registration, compute_metrics, history_row
 from ..schedule import Callback, CycleEnd, ScheduleOutcome, run_schedule
@@ -107,18 +107,24 @@ def resolve_similarity(reference: np.ndarray, matching: np.ndarray, config: RunC
     On a pair of one contrast (:class:`jacreg.core.modality.ModalityCheck`) auto is
     the SSD term with the configured weight; otherwise the optimize keys of
     :data:`jacreg.core.modality.TWO_CONTRASTS` replace the configured ones (a light
-    mutual-information term on the NGF cost, percentile-scaled steps). Other values
-    of ``similarity`` come back unchanged (check None). With masks
-    only the pixels inside them are judged.
+    mutual-information term on the NGF cost, percentile-scaled steps), and the blur
+    count becomes :data:`jacreg.core.modality.TWO_CONTRASTS_BLUR` unless the config
+    sets ``preprocess.blur.count`` itself. Other values of ``similarity`` come back
+    unchanged (check None). With masks only the pixels inside them are judged.
     """
     if config.optimize.similarity != "auto":
         return config, None
     check = check_modality(reference, matching, reference_mask, matching_mask)
     update: dict = {"similarity": "ssd"}
+    changed: dict = {}
     if not check.same_contrast:
         update.update(TWO_CONTRASTS)
-    optimize = config.optimize.model_copy(update=update)
-    return config.model_copy(update={"optimize": optimize}), check
+        blur = config.preprocess.blur
+        if "count" not in blur.model_fields_set:  # a blur count of the user's own stays
+            changed["preprocess"] = config.preprocess.model_copy(
+                update={"blur": blur.model_copy(update={"count": TWO_CONTRASTS_BLUR})})
+    changed["optimize"] = config.optimize.model_copy(update=update)
+    return config.model_copy(update=changed), check
 
 
 def similarity_used(optimize: OptimizeConfig) -> str:
