@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 
 def as_mask(mask: np.ndarray | None) -> np.ndarray | None:
@@ -58,6 +57,8 @@ def fill_outside(image: np.ndarray, inside: np.ndarray | None) -> np.ndarray:
     """
     if inside is None:
         return image
+    from scipy import ndimage  # on use: importing scipy costs `import jacreg` ~0.2 s
+
     # for every pixel, the row and column of the nearest inside pixel (distance 0 inside)
     _, (rows, cols) = ndimage.distance_transform_edt(~inside, return_indices=True)
     return np.asarray(image)[rows, cols]

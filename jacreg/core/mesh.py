@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from . import kernels
 from .sampling import as_complex, as_vectors, row_bands
@@ -186,6 +185,8 @@ def render(matching: np.ndarray, positions: np.ndarray) -> Rendering:
     field[..., 0] -= np.arange(shape[1], dtype=np.float32)
     field[..., 1] -= np.arange(shape[0], dtype=np.float32)[:, None]
     if not covered.all() and covered.any():
+        from scipy import ndimage  # on use: importing scipy costs `import jacreg` ~0.2 s
+
         iy, ix = ndimage.distance_transform_edt(~covered, return_distances=False,
                                                 return_indices=True)
         field = field[iy, ix]

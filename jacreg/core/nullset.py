@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 #: The 8-neighbourhood as (dy, dx); the first four are the "forward" half.
 OFFSETS: tuple[tuple[int, int], ...] = (
@@ -119,6 +118,8 @@ def label_regions(classes: np.ndarray) -> tuple[np.ndarray, int]:
     count : int
         Number of regions over all three classes.
     """
+    from scipy import ndimage  # on use: importing scipy costs `import jacreg` ~0.2 s
+
     labels = np.zeros(classes.shape, dtype=np.int32)
     count = 0
     for value in (-1, 0, 1):
