@@ -728,12 +728,15 @@ def startup_times() -> dict[str, float]:
 def _kernel_loading_seconds(run: str, env: dict[str, str]) -> float:
     """What loading the cached kernels costs a fresh process: its first run minus its second.
 
-    Both runs are the same registration in one process (``run``, the cache warm): the
-    first also imports numba and loads every kernel it calls from the cache, the second
-    finds them loaded, so the difference is the loading alone, whatever the kernels save.
+    Both runs are the same registration in one process (``run`` after its first
+    statement, the imports, which happen before the clock starts: the bench times
+    ``import jacreg`` on its own), the cache warm: the first also imports numba and loads
+    every kernel it calls from the cache, the second finds them loaded, so the
+    difference is the loading alone, whatever the kernels save.
     """
-    timed = (f"import time; t0 = time.perf_counter(); {run}; t1 = time.perf_counter(); "
-             f"{run.split('; ', 1)[1]}; t2 = time.perf_counter(); "
+    imports, registration = run.split("; ", 1)
+    timed = (f"{imports}; import time; t0 = time.perf_counter(); {registration}; "
+             f"t1 = time.perf_counter(); {registration}; t2 = time.perf_counter(); "
              "print((t1 - t0) - (t2 - t1))")
     done = subprocess.run([sys.executable, "-c", timed], check=True, capture_output=True,
                           text=True, cwd=ROOT, env={**os.environ, **env})
