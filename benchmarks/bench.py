@@ -48,6 +48,7 @@ import cv2
 import numpy as np
 
 import jacreg
+from jacreg.core.modality import GRADIENT_STRUCTURE_ALONE, GRADIENT_STRUCTURE_BLUR
 from jacreg.methods import as_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,6 +88,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the gradient-structure cost alone, as auto ran it on two contrasts before its mi term
     "default, ngf-relative alone": {"optimize.similarity": "ssd", "optimize.intensity_weight": 0.0,
                                     "optimize.objective": "ngf-relative", "optimize.damping": 0.2},
+    # the gradient-structure cost registering on its own: intensity weight exactly 0, ssd
+    # pinned (no mi/ncc term), jacreg.core.modality's named setting for it
+    "default, gradient structure alone (GRADIENT_STRUCTURE_ALONE)": {
+        **{f"optimize.{key}": value for key, value in GRADIENT_STRUCTURE_ALONE.items()},
+        "preprocess.blur.count": GRADIENT_STRUCTURE_BLUR},
     "default, fixed sigma": {"optimize.regularization.scale_with_blur": False},
     "default, single scale": {"multiscale.enabled": False},
     "default, full-size cycles": {"multiscale.downsample": False},

@@ -27,6 +27,7 @@ COLUMNS = {
     "default": "defaults",
     "default, no intensity term (ssd pinned)": "defaults, intensity term off",
     "default, ngf-relative alone": "`ngf-relative` alone",
+    "default, gradient structure alone (GRADIENT_STRUCTURE_ALONE)": "gradient structure alone",
     "default, similarity mi": "`similarity: mi`",
     "default, similarity ncc": "`similarity: ncc`",
     "simpleitk-demons": "SimpleITK demons",

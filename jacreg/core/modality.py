@@ -158,6 +158,34 @@ TWO_CONTRASTS: dict[str, object] = {
 #: scales, inverted / non-monotone / T2-like): 0.269 -> 0.213, worst 1.78 -> 1.07.
 TWO_CONTRASTS_BLUR = 16
 
+
+#: ``optimize`` keys of the gradient-structure cost registering on its own: no intensity
+#: term at all (weight exactly 0, ``ssd`` pinned so that no MI/NCC state runs), the
+#: contrast-invariant NGF with a large edge eps (2x each image's mean gradient norm:
+#: weak gradients, noise and texture count less against the strong edges, and the cost
+#: grows smoothly with a misalignment instead of saturating at ``1 - cos^2``), a light
+#: damping (nodes whose NGF cost is below 0.02 slow down) and the cost's slope by central
+#: differences over one pixel. With :data:`GRADIENT_STRUCTURE_BLUR`, through the bench's
+#: quality runs (mean EPE ratio): 21 mono-modal runs of record 0.116 -> 0.097 (demons
+#: 0.112), 7 real-image runs 0.090 -> 0.072 (demons 0.078), 23 multi-modal 0.603 -> 0.464.
+#: A plateau, not a peak: edge eps 1.5-3 x damping 0.01-0.04 all gave 0.093-0.106 and
+#: 0.071-0.078. The absolute ``ngf`` eps of the defaults at 0.2 beat it on the phantom
+#: pairs (0.093) but not on real images (0.27: its eps swamps their weaker gradients).
+GRADIENT_STRUCTURE_ALONE: dict[str, object] = {
+    "similarity": "ssd",
+    "intensity_weight": 0.0,
+    "objective": "ngf-relative",
+    "edge_eps": 2.0,
+    "damping": 0.02,
+    "cost_gradient": "difference",
+}
+
+#: ``preprocess.blur.count`` that goes with :data:`GRADIENT_STRUCTURE_ALONE`: the
+#: default 64 gives 0.099 on the mono-modal runs but 0.765 on the multi-modal ones (the
+#: two-stain pair 5.0 and 4.5: its error is made in the most blurred cycles, as with
+#: :data:`TWO_CONTRASTS`).
+GRADIENT_STRUCTURE_BLUR = TWO_CONTRASTS_BLUR
+
 #: Blur (px) of both images before :func:`edge_alignment` (noise and aliasing weigh less).
 ALIGNMENT_SIGMA = 1.0
 
