@@ -164,7 +164,7 @@ class OptimizeConfig(_Section):
         description="Intensity term weighted by intensity_weight: SSD (R(p) - M_k)^2, local "
         "NCC^2 (ANTs CC) or mutual information (Mattes); ncc and mi work across modalities. "
         "auto: ssd when the pair has one contrast (intensity distributions alike), else "
-        "mi at weight 0.03 (not ssd) with ngf-relative, damping 0.2 and percentile steps "
+        "mi at weight 0.1 (not ssd) with ngf-relative, damping 0.2 and percentile steps "
         "(P50, h 0.4), and a blur count of 16 unless preprocess.blur.count is set "
         "(metrics: similarity_used).",
     )

@@ -138,10 +138,13 @@ def check_modality(reference: np.ndarray, matching: np.ndarray,
 #: damping measured best for it, and steps that follow the cost gradient's strength (a
 #: node's step ``h min(|grad c_k| / P50, 1)``, so that the weight sets the terms' balance
 #: instead of only the direction). Measured on the 23 multi-modal pairs (README,
-#: multi-modal): mean EPE ratio 0.501 -> 0.423, pairs above 0.5 11 -> 9, none new.
+#: multi-modal): mean EPE ratio 0.501 -> 0.423, pairs above 0.5 11 -> 9, none new. The
+#: weight 0.1 (0.03 before) with the blur count below: 23 pairs 0.381 -> 0.370 (none newly
+#: above 0.5), 36 large-motion remapped pairs 0.213 -> 0.200, 8 at 256 px 0.269 -> 0.258;
+#: 0.07 gives 0.373, 0.15 0.381 (the two-stain pair at 128 px 0.57 -> 0.75).
 TWO_CONTRASTS: dict[str, object] = {
     "similarity": "mi",
-    "intensity_weight": 0.03,
+    "intensity_weight": 0.1,
     "objective": "ngf-relative",
     "damping": 0.2,
     "step_scale": "percentile",
