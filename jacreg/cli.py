@@ -159,7 +159,7 @@ def run(config: Path | None, reference: Path | None, matching: Path | None,
     if reference is not None or matching is not None or config is None:
         config, output = _pair_config(config, reference, matching, output, overrides)
     folder, result = run_experiment(config, output, overrides=list(overrides), force=force,
-                                    progress=not quiet)
+                                    progress=not quiet, picture_worker=True)
     metrics = result.metrics
     if not quiet:
         # the whole command's time (reading, registering, writing); metrics.json has the parts

@@ -17,6 +17,7 @@ from .io import read_field, read_mask, read_pair
 from .methods import register
 from .outputs import staged_folder
 from .report.folder import write_result
+from .report.worker import PictureWorker, wanted
 from .result import Registration
 from .sizing import warn_if_slow
 
@@ -62,6 +63,7 @@ def run_experiment(
     overrides: list[str] | None = None,
     force: bool = False,
     progress: bool = True,
+    picture_worker: bool = False,
 ) -> tuple[Path, Registration]:
     """Run one experiment and write its output folder.
 
@@ -78,6 +80,10 @@ def run_experiment(
         see :mod:`jacreg.outputs` for the folders that are never replaced.
     progress : bool
         Show a progress bar on stderr.
+    picture_worker : bool
+        Draw the pictures in a second process started before the registration
+        (:mod:`jacreg.report.worker`; what ``jacreg run`` does for images of at least
+        128 x 128 px). Off by default: the library starts no process of its own.
 
     Returns
     -------
@@ -98,6 +104,9 @@ def run_experiment(
                            config.reference_mask, config.matching_mask) if p]
     with staged_folder(folder, force=force, inputs=inputs) as staging:
         log, handler = _logger(staging / "run.log")
+        # started first, so that it imports matplotlib while the registration runs
+        worker = (PictureWorker.start() if picture_worker
+                  and wanted(reference.shape, config.output.pictures) else None)
         try:
             log.info("jacreg %s on Python %s (%s)", __version__, platform.python_version(),
                      platform.machine())
@@ -112,12 +121,14 @@ def run_experiment(
                         if cycle.downsample > 1 else "")
                 log.info("cycle %d: blur %d%s, %d iterations, stopped by %s", index, cycle.blur,
                          size, cycle.iterations, cycle.stop_reason)
-            write_result(staging, result, log)
+            write_result(staging, result, log, worker)
             log.info("done in %.2f s", time.perf_counter() - started)
             if config.output.report and config.output.pictures != "none":
                 # last, and never at the cost of the numbers; a page of no pictures is none
                 _write_report(staging, folder.name, log)
         finally:
+            if worker is not None:  # before the staging folder may be removed
+                worker.stop()
             log.removeHandler(handler)
             handler.close()
     return folder, result

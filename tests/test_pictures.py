@@ -19,6 +19,7 @@ from jacreg.methods import as_config
 from jacreg.report import curves, images, mesh
 from jacreg.report import field as field_pictures
 from jacreg.report import folder as folder_writer
+from jacreg.report import pictures as picture_jobs
 from jacreg.report.folder import write_pictures
 from jacreg.report.montage import MAX_WIDTH, Axis, Cell, plot_montage, table_bands
 from jacreg.result import CycleSummary, Registration
@@ -153,7 +154,7 @@ def test_difference_pictures_are_drawn_on_one_scale(tmp_path, monkeypatch):
     def record(path, difference, vmax, title, covered=None):
         drawn[path.name] = vmax
 
-    monkeypatch.setattr(folder_writer, "plot_difference", record)
+    monkeypatch.setattr(picture_jobs, "plot_difference", record)
     write_pictures(tmp_path, synthetic_result(48, "basic"))
     assert set(drawn) == {"difference_before.png", "difference.png"}
     assert drawn["difference_before.png"] == drawn["difference.png"] > 1 / 255
@@ -229,7 +230,7 @@ def test_a_failing_picture_is_skipped_and_the_numbers_are_written(write_config, 
     def no_memory(*args, **kwargs):
         raise MemoryError("picture too big")
 
-    monkeypatch.setattr(folder_writer, "plot_field", no_memory)
+    monkeypatch.setattr(picture_jobs, "plot_field", no_memory)
     with pytest.warns(JacregWarning, match="field.png skipped: MemoryError"):
         folder, _ = run_experiment(_fast_config(write_config), tmp_path / "out", progress=False)
     names = {p.name for p in folder.iterdir()}

@@ -473,10 +473,11 @@ def plot_csp(
                (ax_fm, mat, "(e) feature lines over the matching image")]
     for ax, image, title in images:
         ax.imshow(image, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
-        ax.set_title(title, fontsize=9)
+        ax.set_title(title, fontsize=9, y=1.0)
     classes = np.sign(det)
     ax_d.imshow(classes, cmap=SIGN_CMAP, vmin=-1, vmax=1, interpolation="nearest")
-    ax_d.set_title("(f) Jacobian sign: negative red, zero green, positive blue", fontsize=9)
+    ax_d.set_title("(f) Jacobian sign: negative red, zero green, positive blue", fontsize=9,
+                  y=1.0)
     for ax, colour in ((ax_fr, line_color), (ax_fm, line_color), (ax_d, "#ffdd00")):
         ax.add_artist(segments_artist(curves.spatial, colour, width))
     for ax in (ax_r, ax_m, ax_fr, ax_fm, ax_d):
@@ -497,7 +498,7 @@ def plot_csp(
     ax_c.set_xlabel("reference value")
     ax_c.set_ylabel("matching value")
     ax_c.set_title(f"(c) continuous scatterplot, {len(curves.data)} critical segments",
-                   fontsize=9)
+                   fontsize=9, y=1.0)
     fig.suptitle("continuous scatterplot of the pair and the image of the nullset d = 0",
                  fontsize=10)
     save_figure(fig, Path(path))

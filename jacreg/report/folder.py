@@ -1,8 +1,9 @@
 """The output folder of a run: ``config.yaml``, ``sad.csv``, ``nodes.npz``, ``metrics.json``, PNGs.
 
 :func:`write_result` writes them in the order that keeps a partial folder from
-looking complete; the pictures come from :mod:`.images`, :mod:`.mesh`,
-:mod:`.curves`, :mod:`.field` and :mod:`.csp`.
+looking complete; the pictures are :mod:`.pictures`' jobs (drawn by :mod:`.images`,
+:mod:`.mesh`, :mod:`.curves`, :mod:`.field` and :mod:`.csp`), imported only when
+drawing, in this process or in a :mod:`.worker`, so writing numbers needs no matplotlib.
 """
 
 from __future__ import annotations
@@ -13,27 +14,17 @@ import os
 import warnings
 import zipfile
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from ..config import dump_yaml
-from ..core.nullset import crossing_points, label_regions, sign_classes
+from ..core.nullset import label_regions
 from ..errors import JacregWarning
 from ..io import write_json, write_png
 from ..result import HISTORY_COLUMNS, Registration
-from .curves import plot_curves
-from .field import plot_field, plot_map_jacobian
-from .images import (
-    absolute_difference,
-    checkerboard,
-    display_image,
-    plot_difference,
-    shared_vmax,
-    write_image_picture,
-)
-from .mesh import plot_grid, plot_regions, plot_sign_classes, snapshot_frames, write_snapshots
+from .worker import PictureWorker, WorkerGone
 
 
 def write_history(path: Path, history: list[dict]) -> None:
@@ -108,91 +99,17 @@ BASIC_PICTURES = ("difference_before.png", "difference.png", "grid.png", "sad.pn
 DATA_PNGS = ("warped.png", "reference.png", "matching.png")
 
 
-def picture_jobs(result: Registration) -> list[tuple[tuple[str, ...], Callable]]:
-    """``(file names, draw(folder))`` of every optional picture of ``result``, in order.
+def __getattr__(name: str):
+    # the drawing jobs live in .pictures, imported (with matplotlib) only when drawing
+    if name == "picture_jobs":
+        from .pictures import picture_jobs
 
-    Each job draws at a bounded size (:mod:`jacreg.report`), so the picture stage
-    of a large run needs a few display-sized arrays beside the result.
-    """
-    ref, warped, covered = result.reference, result.warped, result.rendering.covered
-    scale: dict[str, float] = {}
-    # the reference mask's outline on the pictures of the reference frame (none: as before)
-    outline = {} if result.reference_mask is None else {"outline": result.reference_mask}
-
-    def difference_scale() -> dict[str, float]:
-        """One colour scale for both differences (measured on what is drawn), computed once.
-
-        Inside the pictures' guards: if it fails, the two difference pictures are skipped.
-        """
-        if not scale:
-            before = absolute_difference(ref, result.matching)
-            after = absolute_difference(ref, warped)
-            scale.update(vmax=shared_vmax(display_image(before), display_image(after)),
-                         before=_mean(before, covered), after=_mean(after, covered))
-        return scale
-
-    jobs: list[tuple[tuple[str, ...], Callable]] = [
-        (("difference_before.png",), lambda f: plot_difference(
-            f / "difference_before.png", absolute_difference(ref, result.matching),
-            difference_scale()["vmax"],
-            f"|R - M| before registration, mean {difference_scale()['before']:.4f}",
-            **outline)),
-        (("difference.png",), lambda f: plot_difference(
-            f / "difference.png", absolute_difference(ref, warped), difference_scale()["vmax"],
-            f"|R - warped| after registration, mean {difference_scale()['after']:.4f}; "
-            "grey: not covered", covered, **outline)),
-        (("grid.png",), lambda f: plot_grid(f / "grid.png", result.reference_pre, result.final)),
-        (("sad.png",), lambda f: plot_curves(f / "sad.png", result.history)),
-        (("checkerboard.png",), lambda f: write_image_picture(
-            f / "checkerboard.png", checkerboard(display_image(ref), display_image(warped)),
-            **outline)),
-        (("field.png",), lambda f: plot_field(f / "field.png", result.field)),
-        (("map_jacobian.png",), lambda f: plot_map_jacobian(f / "map_jacobian.png",
-                                                            result.field)),
-    ]
-    if result.decomposition_first is not None:
-        jobs += [
-            (("jacobian.png",), lambda f: _plot_jacobian(f / "jacobian.png", result)),
-            (("regions.png",), lambda f: plot_regions(
-                f / "regions.png", *label_regions(result.cycle_classes[-1]))),
-            (("csp.png",), lambda f: _plot_csp(f / "csp.png", result)),
-        ]
-    if result.snapshots:
-        cycles = [(c.blur, c.iterations) for c in result.cycles]
-        jobs.append((("snapshots.png", "snapshots.gif"), lambda f: write_snapshots(
-            f, result.reference_pre, snapshot_frames(result.snapshots, cycles, result.final))))
-    return jobs
+        return picture_jobs
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def _mean(values: np.ndarray, mask: np.ndarray) -> float:
-    """Mean of ``values`` where ``mask`` (the figures' covered pixels), NaN if none."""
-    return float(values[mask].mean()) if mask.any() else float("nan")
-
-
-def _plot_jacobian(path: Path, result: Registration) -> None:
-    first = result.decomposition_first
-    final_classes = sign_classes(result.det_final, result.config.optimize.near_zero)
-    plot_sign_classes(path, [
-        ("first iteration", first.positions, first.classes, crossing_points(first)),
-        ("last iteration", result.final, final_classes, result.cycle_crossings[-1]),
-    ])
-
-
-def _plot_csp(path: Path, result: Registration) -> None:
-    """``csp.png`` of the preprocessed pair, averaged down to at most 256 px per side.
-
-    The scatterplot splats two triangles per pixel cell; at full size a 2048 px
-    pair needs gigabytes (and minutes) for a picture of 256 x 256 bins.
-    """
-    from .csp import plot_csp
-
-    scale = min(1.0, 256 / max(result.reference_pre.shape))
-    plot_csp(path, display_image(result.reference_pre, scale),
-             display_image(result.matching_pre, scale))
-
-
-def write_pictures(folder: Path, result: Registration,
-                   log: logging.Logger | None = None) -> list[str]:
+def write_pictures(folder: Path, result: Registration, log: logging.Logger | None = None,
+                   worker: PictureWorker | None = None) -> list[str]:
     """The PNGs of a run (see the README's output list); returns the names skipped.
 
     ``output.pictures`` picks them: ``all``; ``basic`` (:data:`BASIC_PICTURES`
@@ -200,6 +117,11 @@ def write_pictures(folder: Path, result: Registration,
     optional picture is drawn in its own guard: one that fails (a
     ``MemoryError``, any error of matplotlib or OpenCV) is logged, reported as
     a warning and skipped, its partial file removed; the run stays complete.
+
+    With ``worker`` (a :class:`~.worker.PictureWorker` already sent this job)
+    the optional pictures are the worker's: this writes the data PNGs and waits
+    for its list of failures. A worker that is gone is stopped, logged, and the
+    pictures are drawn here instead.
     """
     choice = result.config.output.pictures
     write_png(folder / "warped.png", result.warped)
@@ -207,28 +129,48 @@ def write_pictures(folder: Path, result: Registration,
         return []
     write_png(folder / "reference.png", result.reference_pre)
     write_png(folder / "matching.png", result.matching_pre)
-    skipped: list[str] = []
-    for names, draw in picture_jobs(result):
-        if choice == "basic" and names[0] not in BASIC_PICTURES:
-            continue
+    failures = None
+    if worker is not None:
         try:
-            draw(folder)
-        except Exception as exc:  # noqa: BLE001 - a picture never costs the numbers
-            for name in names:  # a half-written picture of ours must not look complete
-                (folder / name).unlink(missing_ok=True)
-            _skip(log, names, exc)
-            skipped.extend(names)
+            failures = worker.failures()
+        except WorkerGone as exc:
+            worker.stop()  # nothing of it writes into the folder while the pictures are redrawn
+            if log is not None:
+                log.warning("picture worker: %s; drawing the pictures in the main process", exc)
+    if failures is None:
+        from .pictures import draw_pictures
+
+        failures = draw_pictures(folder, result)
+    skipped: list[str] = []
+    for names, reason in failures:
+        _skip(log, names, reason)
+        skipped.extend(names)
     return skipped
 
 
-def _skip(log: logging.Logger | None, names: Sequence[str], exc: BaseException) -> None:
-    message = f"picture {', '.join(names)} skipped: {type(exc).__name__}: {exc}"
+def _skip(log: logging.Logger | None, names: Sequence[str], reason: str) -> None:
+    message = f"picture {', '.join(names)} skipped: {reason}"
     if log is not None:
         log.warning("%s", message)
     warnings.warn(message, JacregWarning, stacklevel=3)
 
 
-def write_result(folder: Path, result: Registration, log: logging.Logger) -> None:
+def _submitted(worker: PictureWorker | None, folder: Path, result: Registration,
+               log: logging.Logger) -> PictureWorker | None:
+    """``worker`` once it has taken the job of drawing ``result``'s pictures, else ``None``."""
+    if worker is None or result.config.output.pictures == "none":
+        return None
+    try:
+        worker.submit(folder, result)
+    except WorkerGone as exc:
+        worker.stop()
+        log.warning("picture worker: %s; drawing the pictures in the main process", exc)
+        return None
+    return worker
+
+
+def write_result(folder: Path, result: Registration, log: logging.Logger,
+                 worker: PictureWorker | None = None) -> None:
     """Write every output file of a run into ``folder`` (which exists).
 
     Order matters. ``metrics.json`` is how a sweep recognises a finished run,
@@ -242,12 +184,17 @@ def write_result(folder: Path, result: Registration, log: logging.Logger) -> Non
     ``folder`` is a hidden ``.NAME.partial-*`` sibling until every file is
     written, so a run killed mid-way never leaves a ``metrics.json`` under the
     output's own name.
+
+    With ``worker`` (:mod:`.worker`) the pictures are sent to it first and drawn
+    while the numbers are written here; the final ``metrics.json`` still waits
+    for them. The caller stops the worker (also when this raises).
     """
+    worker = _submitted(worker, folder, result, log)
     (folder / "config.yaml").write_text(dump_yaml(result.config), encoding="utf-8")
     write_history(folder / "sad.csv", result.history)
     write_nodes(folder / "nodes.npz", result)
     write_json(folder / "metrics.json", {**result.metrics, "pictures_skipped": None})
-    skipped = write_pictures(folder, result, log)
+    skipped = write_pictures(folder, result, log, worker)
     result.metrics["pictures_skipped"] = skipped
     staged = folder / ".metrics.json.tmp"
     write_json(staged, result.metrics)

@@ -1,0 +1,122 @@
+"""The picture worker of ``jacreg run``: same pictures, failures and deaths handled in the main."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import signal
+
+import pytest
+
+from jacreg.errors import JacregWarning
+from jacreg.report import worker as worker_module
+from jacreg.report.folder import write_pictures, write_result
+from jacreg.report.worker import PictureWorker, WorkerGone, pictures_only, wanted
+
+from .test_pictures import DATA_PNGS, PICTURES_ALL, synthetic_result
+
+
+class _Lines(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__()
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+def _log() -> tuple[logging.Logger, _Lines]:
+    log = logging.getLogger(f"test.worker.{id(object())}")
+    log.propagate = False
+    lines = _Lines()
+    log.addHandler(lines)
+    return log, lines
+
+
+@pytest.fixture
+def worker():
+    started = PictureWorker.start()
+    assert started is not None
+    yield started
+    started.stop()
+
+
+def test_the_worker_is_for_the_cli_on_large_enough_images(monkeypatch):
+    monkeypatch.delenv(worker_module.ENVIRONMENT, raising=False)
+    assert wanted((128, 128), "all") and wanted((1000, 20), "basic")
+    assert not wanted((127, 128), "all")  # too short a registration to hide its start
+    assert not wanted((512, 512), "none")  # nothing to draw
+    monkeypatch.setenv(worker_module.ENVIRONMENT, "0")
+    assert not wanted((512, 512), "all")
+
+
+def test_the_worker_is_sent_only_what_the_pictures_draw():
+    result = synthetic_result(16)
+    result = dataclasses.replace(result, cycle_positions=[result.original, result.final])
+    sent = pictures_only(result)
+    assert len(sent.cycle_positions) == len(sent.cycle_classes) == 1
+    assert sent.cycle_positions[0] is result.final
+    assert sent.cycle_crossings[-1] is result.cycle_crossings[-1]
+    assert len(result.cycle_positions) == 2  # the result itself is untouched
+
+
+@pytest.mark.slow
+def test_the_worker_draws_the_same_pictures_as_the_main_process(tmp_path, worker):
+    result = synthetic_result(24)
+    here, there = tmp_path / "here", tmp_path / "there"
+    here.mkdir()
+    there.mkdir()
+    assert write_pictures(here, result) == []
+    worker.submit(there, result)
+    assert write_pictures(there, result, worker=worker) == []
+    names = {p.name for p in there.iterdir()}
+    assert names == {p.name for p in here.iterdir()} == PICTURES_ALL | DATA_PNGS
+    for name in names:  # drawn by the same code from the same arrays: the same bytes
+        assert (there / name).read_bytes() == (here / name).read_bytes(), name
+
+
+@pytest.mark.slow
+def test_a_picture_failing_in_the_worker_is_skipped_and_warned_here(tmp_path, worker):
+    result = dataclasses.replace(synthetic_result(24, "basic"), history=[])  # no sad.png
+    log, lines = _log()
+    worker.submit(tmp_path, result)
+    with pytest.warns(JacregWarning, match=r"picture sad\.png skipped: \w+Error"):
+        skipped = write_pictures(tmp_path, result, log, worker=worker)
+    assert skipped == ["sad.png"]
+    assert not (tmp_path / "sad.png").exists()
+    assert (tmp_path / "grid.png").is_file()
+    assert any("sad.png skipped" in line for line in lines.lines)
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_leaves_the_pictures_to_the_main_process(tmp_path, worker):
+    result = synthetic_result(24, "basic")
+    log, lines = _log()
+    os.kill(worker.pid, signal.SIGKILL)
+    write_result(tmp_path, result, log, worker)  # sending or waiting finds it dead
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"difference_before.png", "difference.png", "grid.png", "sad.png"} <= names
+    assert {"metrics.json", "nodes.npz", "sad.csv", "config.yaml"} <= names
+    assert result.metrics["pictures_skipped"] == []
+    assert any(line.startswith("picture worker:") and "main process" in line
+               for line in lines.lines)
+    with pytest.raises(WorkerGone):  # and it stays gone
+        worker.failures()
+
+
+def test_run_experiment_starts_no_worker_unless_asked(write_config, tmp_path, monkeypatch):
+    from jacreg.run import run_experiment
+
+    from .conftest import FAST, sample_paths
+
+    def refuse() -> None:
+        raise AssertionError("the library started a picture worker")
+
+    monkeypatch.setattr(worker_module, "MIN_PIXELS", 1)  # a worker would be wanted here
+    monkeypatch.setattr(PictureWorker, "start", staticmethod(refuse))
+    monkeypatch.setattr("jacreg.report.folder.write_pictures", lambda *args, **kwargs: [])
+    config = write_config({**sample_paths("phantom_rot05"), **FAST,
+                           "output": {"pictures": "basic", "report": False}})
+    folder, _ = run_experiment(config, tmp_path / "out", progress=False)
+    assert (folder / "metrics.json").is_file()
