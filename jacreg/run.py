@@ -17,7 +17,7 @@ from .io import read_field, read_mask, read_pair
 from .methods import register
 from .outputs import staged_folder
 from .report.folder import write_result
-from .report.worker import PictureWorker, wanted
+from .report.worker import start_workers, worker_count
 from .result import Registration
 from .sizing import warn_if_slow
 
@@ -81,7 +81,7 @@ def run_experiment(
     progress : bool
         Show a progress bar on stderr.
     picture_worker : bool
-        Draw the pictures in a second process started before the registration
+        Draw the pictures in a worker process started before the registration
         (:mod:`jacreg.report.worker`; what ``jacreg run`` does for images of at least
         128 x 128 px). Off by default: the library starts no process of its own.
 
@@ -104,9 +104,9 @@ def run_experiment(
                            config.reference_mask, config.matching_mask) if p]
     with staged_folder(folder, force=force, inputs=inputs) as staging:
         log, handler = _logger(staging / "run.log")
-        # started first, so that it imports matplotlib while the registration runs
-        worker = (PictureWorker.start() if picture_worker
-                  and wanted(reference.shape, config.output.pictures) else None)
+        # started first, so that they import matplotlib while the registration runs
+        workers = start_workers(worker_count(reference.shape, config.output.pictures)
+                                if picture_worker else 0)
         try:
             log.info("jacreg %s on Python %s (%s)", __version__, platform.python_version(),
                      platform.machine())
@@ -121,13 +121,13 @@ def run_experiment(
                         if cycle.downsample > 1 else "")
                 log.info("cycle %d: blur %d%s, %d iterations, stopped by %s", index, cycle.blur,
                          size, cycle.iterations, cycle.stop_reason)
-            write_result(staging, result, log, worker)
+            write_result(staging, result, log, workers)
             log.info("done in %.2f s", time.perf_counter() - started)
             if config.output.report and config.output.pictures != "none":
                 # last, and never at the cost of the numbers; a page of no pictures is none
                 _write_report(staging, folder.name, log)
         finally:
-            if worker is not None:  # before the staging folder may be removed
+            for worker in workers:  # before the staging folder may be removed
                 worker.stop()
             log.removeHandler(handler)
             handler.close()

@@ -12,7 +12,7 @@ import pytest
 from jacreg.errors import JacregWarning
 from jacreg.report import worker as worker_module
 from jacreg.report.folder import write_pictures, write_result
-from jacreg.report.worker import PictureWorker, WorkerGone, pictures_only, wanted
+from jacreg.report.worker import PictureWorker, WorkerGone, job, pictures_only, worker_count
 
 from .test_pictures import DATA_PNGS, PICTURES_ALL, synthetic_result
 
@@ -42,13 +42,25 @@ def worker():
     started.stop()
 
 
-def test_the_worker_is_for_the_cli_on_large_enough_images(monkeypatch):
+
+def test_a_worker_is_for_large_enough_images(monkeypatch):
     monkeypatch.delenv(worker_module.ENVIRONMENT, raising=False)
-    assert wanted((128, 128), "all") and wanted((1000, 20), "basic")
-    assert not wanted((127, 128), "all")  # too short a registration to hide its start
-    assert not wanted((512, 512), "none")  # nothing to draw
+    assert worker_count((128, 128), "all") == worker_count((1000, 20), "basic") == 1
+    assert worker_count((127, 128), "all") == 0  # a registration too short to hide its start
+    assert worker_count((512, 512), "none") == 0  # nothing to draw
     monkeypatch.setenv(worker_module.ENVIRONMENT, "0")
-    assert not wanted((512, 512), "all")
+    assert worker_count((512, 512), "all") == 0
+
+
+def test_two_parts_share_the_pictures_without_overlap():
+    from jacreg.report.pictures import in_part, picture_jobs
+
+    names = [names for names, _ in picture_jobs(synthetic_result(16))]
+    first = [n for n in names if in_part(n, 0, 2)]
+    second = [n for n in names if in_part(n, 1, 2)]
+    assert first == [("csp.png",)]
+    assert sorted(first + second) == sorted(names)
+    assert all(in_part(n, 0, 1) for n in names)
 
 
 def test_the_worker_is_sent_only_what_the_pictures_draw():
@@ -63,13 +75,13 @@ def test_the_worker_is_sent_only_what_the_pictures_draw():
 
 @pytest.mark.slow
 def test_the_worker_draws_the_same_pictures_as_the_main_process(tmp_path, worker):
-    result = synthetic_result(24)
+    result = synthetic_result(24)  # all pictures: the worker draws them in two processes
     here, there = tmp_path / "here", tmp_path / "there"
     here.mkdir()
     there.mkdir()
     assert write_pictures(here, result) == []
-    worker.submit(there, result)
-    assert write_pictures(there, result, worker=worker) == []
+    worker.submit(job(there, result))
+    assert write_pictures(there, result, workers=[worker]) == []
     names = {p.name for p in there.iterdir()}
     assert names == {p.name for p in here.iterdir()} == PICTURES_ALL | DATA_PNGS
     for name in names:  # drawn by the same code from the same arrays: the same bytes
@@ -80,9 +92,9 @@ def test_the_worker_draws_the_same_pictures_as_the_main_process(tmp_path, worker
 def test_a_picture_failing_in_the_worker_is_skipped_and_warned_here(tmp_path, worker):
     result = dataclasses.replace(synthetic_result(24, "basic"), history=[])  # no sad.png
     log, lines = _log()
-    worker.submit(tmp_path, result)
+    worker.submit(job(tmp_path, result))
     with pytest.warns(JacregWarning, match=r"picture sad\.png skipped: \w+Error"):
-        skipped = write_pictures(tmp_path, result, log, worker=worker)
+        skipped = write_pictures(tmp_path, result, log, workers=[worker])
     assert skipped == ["sad.png"]
     assert not (tmp_path / "sad.png").exists()
     assert (tmp_path / "grid.png").is_file()
@@ -94,7 +106,7 @@ def test_a_worker_that_dies_leaves_the_pictures_to_the_main_process(tmp_path, wo
     result = synthetic_result(24, "basic")
     log, lines = _log()
     os.kill(worker.pid, signal.SIGKILL)
-    write_result(tmp_path, result, log, worker)  # sending or waiting finds it dead
+    write_result(tmp_path, result, log, [worker])  # sending or waiting finds it dead
     names = {p.name for p in tmp_path.iterdir()}
     assert {"difference_before.png", "difference.png", "grid.png", "sad.png"} <= names
     assert {"metrics.json", "nodes.npz", "sad.csv", "config.yaml"} <= names

@@ -249,7 +249,7 @@ def test_stale_staging_of_dead_processes_is_removed(runner, tmp_path):
 def test_disk_full_while_writing_is_one_line_and_leaves_nothing(runner, tmp_path, monkeypatch):
     import jacreg.run
 
-    def full_disk(folder, result, log):
+    def full_disk(folder, result, log, workers=()):
         (folder / "sad.csv").write_text("half")
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(folder / "nodes.npz"))
 

@@ -24,7 +24,7 @@ from ..core.nullset import label_regions
 from ..errors import JacregWarning
 from ..io import write_json, write_png
 from ..result import HISTORY_COLUMNS, Registration
-from .worker import PictureWorker, WorkerGone
+from .worker import PictureWorker, WorkerGone, job
 
 
 def write_history(path: Path, history: list[dict]) -> None:
@@ -109,7 +109,7 @@ def __getattr__(name: str):
 
 
 def write_pictures(folder: Path, result: Registration, log: logging.Logger | None = None,
-                   worker: PictureWorker | None = None) -> list[str]:
+                   workers: Sequence[PictureWorker] = ()) -> list[str]:
     """The PNGs of a run (see the README's output list); returns the names skipped.
 
     ``output.pictures`` picks them: ``all``; ``basic`` (:data:`BASIC_PICTURES`
@@ -118,10 +118,10 @@ def write_pictures(folder: Path, result: Registration, log: logging.Logger | Non
     ``MemoryError``, any error of matplotlib or OpenCV) is logged, reported as
     a warning and skipped, its partial file removed; the run stays complete.
 
-    With ``worker`` (a :class:`~.worker.PictureWorker` already sent this job)
-    the optional pictures are the worker's: this writes the data PNGs and waits
-    for its list of failures. A worker that is gone is stopped, logged, and the
-    pictures are drawn here instead.
+    With ``workers`` (:class:`~.worker.PictureWorker` s already sent the job) the
+    optional pictures are theirs, each its part: this writes the data PNGs and
+    waits for their lists of failures. A worker that is gone is stopped and
+    logged, and its part drawn here instead.
     """
     choice = result.config.output.pictures
     write_png(folder / "warped.png", result.warped)
@@ -129,23 +129,31 @@ def write_pictures(folder: Path, result: Registration, log: logging.Logger | Non
         return []
     write_png(folder / "reference.png", result.reference_pre)
     write_png(folder / "matching.png", result.matching_pre)
-    failures = None
-    if worker is not None:
+    parts = max((worker.parts for worker in workers), default=1)
+    failures, drawn = [], set()
+    for worker in workers:
         try:
-            failures = worker.failures()
+            failures += worker.failures()
+            drawn.add(worker.part)
         except WorkerGone as exc:
-            worker.stop()  # nothing of it writes into the folder while the pictures are redrawn
-            if log is not None:
-                log.warning("picture worker: %s; drawing the pictures in the main process", exc)
-    if failures is None:
+            worker.stop()  # nothing of it writes into the folder while its part is redrawn
+            _worker_gone(log, exc)
+    missing = [part for part in range(parts) if part not in drawn]
+    if missing:
         from .pictures import draw_pictures
 
-        failures = draw_pictures(folder, result)
+        for part in missing:
+            failures += draw_pictures(folder, result, part, parts)
     skipped: list[str] = []
     for names, reason in failures:
         _skip(log, names, reason)
         skipped.extend(names)
     return skipped
+
+
+def _worker_gone(log: logging.Logger | None, exc: WorkerGone) -> None:
+    if log is not None:
+        log.warning("picture worker: %s; drawing its pictures in the main process", exc)
 
 
 def _skip(log: logging.Logger | None, names: Sequence[str], reason: str) -> None:
@@ -155,22 +163,31 @@ def _skip(log: logging.Logger | None, names: Sequence[str], reason: str) -> None
     warnings.warn(message, JacregWarning, stacklevel=3)
 
 
-def _submitted(worker: PictureWorker | None, folder: Path, result: Registration,
-               log: logging.Logger) -> PictureWorker | None:
-    """``worker`` once it has taken the job of drawing ``result``'s pictures, else ``None``."""
-    if worker is None or result.config.output.pictures == "none":
-        return None
+def _submitted(workers: Sequence[PictureWorker], folder: Path, result: Registration,
+               log: logging.Logger) -> list[PictureWorker]:
+    """The ``workers`` that took the job of drawing ``result``'s pictures (the others stopped)."""
+    if not workers or result.config.output.pictures == "none":
+        return []
     try:
-        worker.submit(folder, result)
+        task = job(folder, result)
     except WorkerGone as exc:
-        worker.stop()
-        log.warning("picture worker: %s; drawing the pictures in the main process", exc)
-        return None
-    return worker
+        for worker in workers:
+            worker.stop()
+        _worker_gone(log, exc)
+        return []
+    taken = []
+    for worker in workers:
+        try:
+            worker.submit(task)
+            taken.append(worker)
+        except WorkerGone as exc:
+            worker.stop()
+            _worker_gone(log, exc)
+    return taken
 
 
 def write_result(folder: Path, result: Registration, log: logging.Logger,
-                 worker: PictureWorker | None = None) -> None:
+                 workers: Sequence[PictureWorker] = ()) -> None:
     """Write every output file of a run into ``folder`` (which exists).
 
     Order matters. ``metrics.json`` is how a sweep recognises a finished run,
@@ -185,16 +202,16 @@ def write_result(folder: Path, result: Registration, log: logging.Logger,
     written, so a run killed mid-way never leaves a ``metrics.json`` under the
     output's own name.
 
-    With ``worker`` (:mod:`.worker`) the pictures are sent to it first and drawn
-    while the numbers are written here; the final ``metrics.json`` still waits
-    for them. The caller stops the worker (also when this raises).
+    With ``workers`` (:mod:`.worker`) the pictures are sent to them first and
+    drawn while the numbers are written here; the final ``metrics.json`` still
+    waits for them. The caller stops the workers (also when this raises).
     """
-    worker = _submitted(worker, folder, result, log)
+    workers = _submitted(workers, folder, result, log)
     (folder / "config.yaml").write_text(dump_yaml(result.config), encoding="utf-8")
     write_history(folder / "sad.csv", result.history)
     write_nodes(folder / "nodes.npz", result)
     write_json(folder / "metrics.json", {**result.metrics, "pictures_skipped": None})
-    skipped = write_pictures(folder, result, log, worker)
+    skipped = write_pictures(folder, result, log, workers)
     result.metrics["pictures_skipped"] = skipped
     staged = folder / ".metrics.json.tmp"
     write_json(staged, result.metrics)

@@ -29,6 +29,16 @@ from .mesh import plot_grid, plot_regions, plot_sign_classes, snapshot_frames, w
 
 #: A picture that failed: its file names and ``"ErrorType: message"``.
 Failure = tuple[tuple[str, ...], str]
+#: Pictures that are a part of their own when the pictures are drawn in two parts (by two
+#: workers): ``csp.png`` costs about as much as all the others together.
+OWN_PART = frozenset({"csp.png"})
+
+
+def in_part(names: tuple[str, ...], part: int, parts: int) -> bool:
+    """Whether the job drawing ``names`` belongs to ``part`` of ``parts`` (1 or 2)."""
+    if parts == 1:
+        return True
+    return (names[0] in OWN_PART) == (part == 0)
 
 
 def picture_jobs(result: Registration) -> list[tuple[tuple[str, ...], Callable]]:
@@ -114,8 +124,11 @@ def _plot_csp(path: Path, result: Registration) -> None:
              display_image(result.matching_pre, scale))
 
 
-def draw_pictures(folder: Path, result: Registration) -> list[Failure]:
+def draw_pictures(folder: Path, result: Registration, part: int = 0,
+                  parts: int = 1) -> list[Failure]:
     """Draw the optional pictures ``output.pictures`` asks for; return the ones that failed.
+
+    ``part`` of ``parts`` (:func:`in_part`) draws only its share, for one of two workers.
 
     Every picture is drawn in its own guard: one that fails (a ``MemoryError``,
     any error of matplotlib or OpenCV) has its partial files removed and is
@@ -127,7 +140,8 @@ def draw_pictures(folder: Path, result: Registration) -> list[Failure]:
         return []
     failures: list[Failure] = []
     for names, draw in picture_jobs(result):
-        if choice == "basic" and names[0] not in BASIC_PICTURES:
+        if (choice == "basic" and names[0] not in BASIC_PICTURES) or not in_part(
+                names, part, parts):
             continue
         try:
             draw(folder)

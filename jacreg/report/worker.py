@@ -1,14 +1,23 @@
 """A second process that draws a run's pictures while the first registers and writes numbers.
 
 ``jacreg run`` (the CLI, not the library) starts one :class:`PictureWorker`
-before the registration: a fresh interpreter (the ``spawn`` context, so no
-OpenCV, OpenBLAS or numba threads are forked) that imports matplotlib and
-draws a small figure (fonts, mathtext) while the registration runs on the
-other core. When the registration is done the main process sends it the
-result and writes ``config.yaml``, ``sad.csv``, ``nodes.npz`` and the data
-PNGs while the worker draws the pictures into the same staging folder; it then
-waits for the worker's list of failed pictures and finishes the folder
-(:func:`jacreg.report.folder.write_result`).
+before the registration: a fresh interpreter (``python -m`` this module; no
+fork of the main process, whose OpenCV, OpenBLAS or numba threads would not
+survive it) that imports matplotlib and draws a small figure (fonts, mathtext)
+while the registration runs on the other core. When the registration is done
+the main process sends the result (pickled, to the worker's stdin) and writes
+``config.yaml``, ``sad.csv``, ``nodes.npz`` and the data PNGs while the worker
+draws the pictures into the same staging folder; it then waits for the reply
+(the failed pictures and the warnings, pickled, on the worker's stdout) and
+finishes the folder (:func:`jacreg.report.folder.write_result`).
+
+For all the pictures of the Jacobian method the worker draws in two parts on
+the two cores (:func:`jacreg.report.pictures.in_part`: ``csp.png``, which
+costs about as much as all the others, and the rest): it forks itself once
+the job has come, warmed up, with one thread only (its BLAS and OpenCV are
+kept single-threaded, and it forks only if ``/proc`` shows a single thread),
+so the second part costs no second start. A part whose process dies is drawn
+by the other.
 
 What the user sees does not change: the worker prints nothing (SIGINT is
 ignored there, the main process stops it), its warnings are sent back and
@@ -22,10 +31,14 @@ run that fails from looking complete.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import multiprocessing
 import os
+import pickle
 import signal
+import subprocess
+import sys
+import threading
 import warnings
 from pathlib import Path
 
@@ -42,46 +55,80 @@ class WorkerGone(Exception):
     """The worker could not take or finish the job (died, refused, failed to start)."""
 
 
-def wanted(shape: tuple[int, ...], pictures: str) -> bool:
-    """Whether a run of images of ``shape`` drawing ``pictures`` should use a worker."""
-    if os.environ.get(ENVIRONMENT, "") == "0" or pictures == "none":
-        return False
-    return int(shape[0]) * int(shape[1]) >= MIN_PIXELS
+def worker_count(shape: tuple[int, ...], pictures: str) -> int:
+    """How many workers (0 or 1) a run of images of ``shape`` drawing ``pictures`` should use.
+
+    None for small images, ``output.pictures: none`` or ``JACREG_PICTURE_WORKER=0``.
+    """
+    if (os.environ.get(ENVIRONMENT, "") == "0" or pictures == "none"
+            or int(shape[0]) * int(shape[1]) < MIN_PIXELS):
+        return 0
+    return 1
+
+
+def start_workers(count: int) -> list[PictureWorker]:
+    """``count`` started workers (fewer where a process cannot be started here)."""
+    workers = [PictureWorker.start() for _ in range(count)]
+    return [worker for worker in workers if worker is not None]
+
+
+def job(folder: Path, result: Registration) -> bytes:
+    """The job a worker is sent: the folder and the result, pickled (once for all workers).
+
+    Raises
+    ------
+    WorkerGone
+        When the result cannot be pickled (then no worker can take it).
+    """
+    try:
+        return pickle.dumps((str(folder), pictures_only(result)),
+                            protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception as exc:  # noqa: BLE001 - whatever pickle raises, the pictures are drawn here
+        raise WorkerGone(f"{type(exc).__name__}: {exc}") from None
+
+
+#: The worker's environment besides the main process's: single-threaded BLAS (it forks).
+SINGLE_THREADED = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class PictureWorker:
-    """One spawned process that draws the pictures of one run (see the module's notes).
+    """One child process that draws the pictures of one run (see the module's notes).
 
     Use :meth:`start`, then :meth:`submit` once, :meth:`failures` once, and
     :meth:`stop` always (it kills a worker still running, e.g. on an error).
     """
 
+    #: The part of the pictures this worker draws, of how many (:func:`in_part`): all of them.
+    part, parts = 0, 1
+
     def __init__(self) -> None:
-        context = multiprocessing.get_context("spawn")
-        self._connection, child = context.Pipe()
-        self._process = context.Process(target=_serve, args=(child,), name="jacreg-pictures",
-                                        daemon=True)
-        try:
-            self._process.start()
-        finally:
-            child.close()
+        # a fresh interpreter on this module (not multiprocessing's spawn, which would run
+        # the main script again in the child: ``python -m jacreg`` has no __main__ guard)
+        package_root = str(Path(__file__).resolve().parents[2])
+        paths = [package_root, *filter(None, [os.environ.get("PYTHONPATH")])]
+        self._process = subprocess.Popen(
+            [sys.executable, "-m", "jacreg.report.worker"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
+            env={**os.environ, **SINGLE_THREADED, "PYTHONPATH": os.pathsep.join(paths)})
 
     @classmethod
     def start(cls) -> PictureWorker | None:
         """A started worker, or ``None`` where a process cannot be started here."""
         try:
             return cls()
-        except (OSError, AssertionError, RuntimeError, ImportError):
-            # no semaphores or no fork here, or a daemonic parent (a sweep's pool worker)
+        except (OSError, ValueError, subprocess.SubprocessError):
             return None
 
     @property
-    def pid(self) -> int | None:
+    def pid(self) -> int:
         """The worker's process id."""
         return self._process.pid
 
-    def submit(self, folder: Path, result: Registration) -> None:
-        """Send the job: draw ``result``'s pictures into ``folder``.
+    def submit(self, task: bytes) -> None:
+        """Send the job (:func:`job`): draw the result's pictures into the folder.
+
+        The worker reads it at once (in a thread), so this returns while the
+        worker may still be warming up.
 
         Raises
         ------
@@ -89,8 +136,9 @@ class PictureWorker:
             When the worker is gone or the result cannot be sent.
         """
         try:
-            self._connection.send((str(folder), pictures_only(result)))
-        except Exception as exc:  # noqa: BLE001 - a broken pipe, or a result that won't pickle
+            self._process.stdin.write(task)
+            self._process.stdin.close()
+        except (OSError, ValueError) as exc:  # a broken pipe: it died
             raise WorkerGone(f"{type(exc).__name__}: {exc}") from None
 
     def failures(self) -> list[tuple[tuple[str, ...], str]]:
@@ -102,10 +150,10 @@ class PictureWorker:
             When the worker died or failed outside a picture's guard.
         """
         try:
-            status, payload, caught = self._connection.recv()
-        except (EOFError, OSError) as exc:
-            code = self._process.exitcode
-            raise WorkerGone(f"it ended (exit status {code})" if code is not None
+            status, payload, caught = pickle.load(self._process.stdout)
+        except Exception as exc:  # noqa: BLE001 - EOF (it died) or a garbled reply
+            code = self._process.wait()
+            raise WorkerGone(f"it ended with exit status {code}" if code
                              else f"{type(exc).__name__}: {exc}") from None
         for category, message in caught:
             warnings.warn(message, category, stacklevel=2)
@@ -114,11 +162,15 @@ class PictureWorker:
         return payload
 
     def stop(self) -> None:
-        """Kill the worker if it still runs and wait for it (quick, and safe to repeat)."""
-        if self._process.pid is not None and self._process.exitcode is None:
-            self._process.kill()
-        self._process.join()
-        self._connection.close()
+        """Kill the worker (and its fork) if it still runs, wait for it; safe to repeat."""
+        if self._process.poll() is None:
+            # its own process group (start_new_session): the fork that draws a part goes too
+            with contextlib.suppress(OSError):
+                os.killpg(self._process.pid, signal.SIGKILL)
+        self._process.wait()
+        for pipe in (self._process.stdin, self._process.stdout):
+            with contextlib.suppress(OSError):
+                pipe.close()
 
 
 def pictures_only(result: Registration) -> Registration:
@@ -134,6 +186,9 @@ def pictures_only(result: Registration) -> Registration:
 
 def _warm_up() -> None:
     """Import the pictures' modules and draw one small figure (fonts, mathtext, log ticks)."""
+    import cv2
+
+    cv2.setNumThreads(1)  # no OpenCV thread pool: the worker forks (two processes, two cores)
     from . import csp, pictures  # noqa: F401 - the imports are the point
     from .images import new_figure
 
@@ -145,29 +200,87 @@ def _warm_up() -> None:
     fig.canvas.draw()
 
 
-def _serve(connection) -> None:
-    """The worker: warm up, take one job, draw it, send back the failures and warnings."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
-    caught: list = []
+def _single_threaded() -> bool:
+    """Whether this process runs one thread (Linux's ``/proc``; elsewhere: not known, no)."""
     try:
-        with warnings.catch_warnings(record=True) as records:
-            warnings.simplefilter("always")
-            _warm_up()
-            records.clear()  # the warm-up's own warnings say nothing about the run
-            try:
-                folder, result = connection.recv()
-            except EOFError:  # stopped before a job came
-                return
-            from .pictures import draw_pictures
+        return len(os.listdir("/proc/self/task")) == 1
+    except OSError:
+        return False
 
-            failures = draw_pictures(Path(folder), result)
-            caught = [(w.category, str(w.message)) for w in records]
+
+def _draw(folder: Path, result: Registration) -> tuple[list, list]:
+    """Draw ``result``'s pictures, in two processes when they pay; (failures, warnings)."""
+    from .pictures import draw_pictures
+
+    with warnings.catch_warnings(record=True) as records:
+        warnings.simplefilter("always")
+        two = (result.config.output.pictures == "all" and result.decomposition_first is not None
+               and hasattr(os, "fork") and _single_threaded())
+        if not two:
+            failures = draw_pictures(folder, result)
+        else:
+            failures = _draw_in_two(folder, result)
+        caught = [(w.category, str(w.message)) for w in records]
+    return failures, caught
+
+
+def _draw_in_two(folder: Path, result: Registration) -> list:
+    """Part 0 in a forked child, part 1 here; a child that dies leaves its part to this one."""
+    from .pictures import draw_pictures
+
+    read, write = os.pipe()
+    child = os.fork()
+    if child == 0:  # the child: draw part 0, send its failures and warnings, leave at once
+        os.close(read)
+        status = 1
+        try:
+            with warnings.catch_warnings(record=True) as records:
+                warnings.simplefilter("always")
+                failures = draw_pictures(folder, result, 0, 2)
+            with os.fdopen(write, "wb") as pipe:
+                pickle.dump((failures, [(w.category, str(w.message)) for w in records]), pipe)
+            status = 0
+        finally:
+            os._exit(status)  # never the parent's clean-up (atexit, buffers) twice
+    os.close(write)
+    failures = draw_pictures(folder, result, 1, 2)
+    with os.fdopen(read, "rb") as pipe:
+        try:
+            theirs, caught = pickle.load(pipe)
+        except Exception:  # noqa: BLE001 - the child died: its part is drawn here
+            theirs, caught = draw_pictures(folder, result, 0, 2), []
+    os.waitpid(child, 0)
+    for category, message in caught:
+        warnings.warn(message, category, stacklevel=1)
+    return theirs + failures
+
+
+def _serve() -> None:
+    """The worker: warm up, take one job from stdin, draw it, reply on stdout."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the main process handles Ctrl-C
+    replies = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # a stray print goes to stderr, never into the replies
+    job: list[bytes] = []
+    # read the job as it comes, so the main process does not wait for the warm-up
+    reader = threading.Thread(target=lambda: job.append(sys.stdin.buffer.read()), daemon=True)
+    reader.start()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the warm-up's warnings say nothing about the run
+            _warm_up()
+        reader.join()
+        if not job[0]:  # stopped before a job came
+            return
+        folder, result = pickle.loads(job[0])
+        del job[:]
+        failures, caught = _draw(Path(folder), result)
         reply = ("done", failures, caught)
     except BaseException as exc:  # noqa: BLE001 - reported to the main process, not printed
-        reply = ("error", f"{type(exc).__name__}: {exc}", caught)
-    try:
-        connection.send(reply)
-    except OSError:
-        pass  # the main process is gone
-    finally:
-        connection.close()
+        reply = ("error", f"{type(exc).__name__}: {exc}", [])
+    with contextlib.suppress(OSError):  # the main process may be gone
+        pickle.dump(reply, replies)
+        replies.close()
+
+
+if __name__ == "__main__":
+    _serve()
