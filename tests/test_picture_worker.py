@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import pickle
 import signal
 
 import pytest
@@ -48,6 +49,7 @@ def test_a_worker_is_for_large_enough_images(monkeypatch):
     assert worker_count((128, 128), "all") == worker_count((1000, 20), "basic") == 1
     assert worker_count((127, 128), "all") == 0  # a registration too short to hide its start
     assert worker_count((512, 512), "none") == 0  # nothing to draw
+    assert worker_count((2049, 2048), "all") == 0  # a copy of the result costs too much
     monkeypatch.setenv(worker_module.ENVIRONMENT, "0")
     assert worker_count((512, 512), "all") == 0
 
@@ -63,14 +65,17 @@ def test_two_parts_share_the_pictures_without_overlap():
     assert all(in_part(n, 0, 1) for n in names)
 
 
-def test_the_worker_is_sent_only_what_the_pictures_draw():
+def test_the_worker_is_sent_only_what_the_pictures_draw(tmp_path):
     result = synthetic_result(16)
-    result = dataclasses.replace(result, cycle_positions=[result.original, result.final])
+    positions = [result.final + cycle for cycle in range(10)]
+    result = dataclasses.replace(result, cycle_positions=positions)
     sent = pictures_only(result)
-    assert len(sent.cycle_positions) == len(sent.cycle_classes) == 1
-    assert sent.cycle_positions[0] is result.final
+    assert sent.cycle_positions == [] and sent.det_initial is None
+    assert len(sent.cycle_classes) == len(sent.cycle_crossings) == 1
     assert sent.cycle_crossings[-1] is result.cycle_crossings[-1]
-    assert len(result.cycle_positions) == 2  # the result itself is untouched
+    assert len(result.cycle_positions) == 10  # the result itself is untouched
+    saved = len(pickle.dumps(result)) - len(job(tmp_path, result))
+    assert saved > 10 * result.final.nbytes
 
 
 @pytest.mark.slow

@@ -47,6 +47,9 @@ from ..result import Registration
 #: Images with fewer pixels than this draw their pictures in the main process: the
 #: registration is too short to hide the worker's start (about a second of CPU).
 MIN_PIXELS = 128 * 128
+#: Images with more pixels than this draw their pictures in the main process: the copy of
+#: the result sent to a worker would cost more memory than the seconds it saves are worth.
+MAX_PIXELS = 2048 * 2048
 #: Environment variable that turns the worker off when set to ``0``.
 ENVIRONMENT = "JACREG_PICTURE_WORKER"
 
@@ -58,10 +61,12 @@ class WorkerGone(Exception):
 def worker_count(shape: tuple[int, ...], pictures: str) -> int:
     """How many workers (0 or 1) a run of images of ``shape`` drawing ``pictures`` should use.
 
-    None for small images, ``output.pictures: none`` or ``JACREG_PICTURE_WORKER=0``.
+    None for images of fewer than :data:`MIN_PIXELS` or more than :data:`MAX_PIXELS`
+    pixels, ``output.pictures: none`` or ``JACREG_PICTURE_WORKER=0``.
     """
+    pixels = int(shape[0]) * int(shape[1])
     if (os.environ.get(ENVIRONMENT, "") == "0" or pictures == "none"
-            or int(shape[0]) * int(shape[1]) < MIN_PIXELS):
+            or not MIN_PIXELS <= pixels <= MAX_PIXELS):
         return 0
     return 1
 
@@ -174,14 +179,17 @@ class PictureWorker:
 
 
 def pictures_only(result: Registration) -> Registration:
-    """``result`` without what no picture draws (the positions of all cycles but the last).
+    """``result`` without what no picture draws, to keep what the worker is sent small.
 
-    Keeps what the worker must be sent small: the per-cycle positions are
-    ``cycles x H x W x 2`` floats (memory maps of unlinked files in large runs).
+    Dropped: the positions of every cycle (``cycles x H x W x 2`` floats, memory maps
+    of unlinked files in large runs), the mesh's start, the first determinants, the
+    last decomposition, all cycles' classes and crossings but the last, the matching
+    mask. The pictures read only the other fields (:func:`.pictures.picture_jobs`).
     """
-    return dataclasses.replace(result, cycle_positions=result.cycle_positions[-1:],
-                               cycle_classes=result.cycle_classes[-1:],
-                               cycle_crossings=result.cycle_crossings[-1:])
+    return dataclasses.replace(
+        result, cycle_positions=[], original=result.original[:0], det_initial=None,
+        decomposition_last=None, cycle_classes=result.cycle_classes[-1:],
+        cycle_crossings=result.cycle_crossings[-1:], matching_mask=None)
 
 
 def _warm_up() -> None:
