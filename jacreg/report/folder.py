@@ -93,18 +93,16 @@ def _compresses(array: np.ndarray) -> bool:
     return len(zlib.compress(sample, 1)) < DEFLATE_BELOW * len(sample)
 
 
-#: The pictures of ``output.pictures: basic`` (besides the data PNGs).
-BASIC_PICTURES = ("difference_before.png", "difference.png", "grid.png", "sad.png")
 #: Raw-size PNGs that are data: ``warped.png`` always, the preprocessed pair unless ``none``.
 DATA_PNGS = ("warped.png", "reference.png", "matching.png")
 
 
 def __getattr__(name: str):
     # the drawing jobs live in .pictures, imported (with matplotlib) only when drawing
-    if name == "picture_jobs":
-        from .pictures import picture_jobs
+    if name in ("picture_jobs", "BASIC_PICTURES"):
+        from . import pictures
 
-        return picture_jobs
+        return getattr(pictures, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
@@ -112,7 +110,7 @@ def write_pictures(folder: Path, result: Registration, log: logging.Logger | Non
                    workers: Sequence[PictureWorker] = ()) -> list[str]:
     """The PNGs of a run (see the README's output list); returns the names skipped.
 
-    ``output.pictures`` picks them: ``all``; ``basic`` (:data:`BASIC_PICTURES`
+    ``output.pictures`` picks them: ``all``; ``basic`` (:data:`.pictures.BASIC_PICTURES`
     and the data PNGs); ``none`` (``warped.png`` only, which is data). Every
     optional picture is drawn in its own guard: one that fails (a
     ``MemoryError``, any error of matplotlib or OpenCV) is logged, reported as

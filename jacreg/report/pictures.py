@@ -16,7 +16,6 @@ from ..core.nullset import crossing_points, label_regions, sign_classes
 from ..result import Registration
 from .curves import plot_curves
 from .field import plot_field, plot_map_jacobian
-from .folder import BASIC_PICTURES
 from .images import (
     absolute_difference,
     checkerboard,
@@ -27,6 +26,8 @@ from .images import (
 )
 from .mesh import plot_grid, plot_regions, plot_sign_classes, snapshot_frames, write_snapshots
 
+#: The pictures of ``output.pictures: basic`` (besides the data PNGs).
+BASIC_PICTURES = ("difference_before.png", "difference.png", "grid.png", "sad.png")
 #: A picture that failed: its file names and ``"ErrorType: message"``.
 Failure = tuple[tuple[str, ...], str]
 #: Pictures that are a part of their own when the pictures are drawn in two parts (by two
