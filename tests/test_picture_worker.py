@@ -137,3 +137,37 @@ def test_run_experiment_starts_no_worker_unless_asked(write_config, tmp_path, mo
                            "output": {"pictures": "basic", "report": False}})
     folder, _ = run_experiment(config, tmp_path / "out", progress=False)
     assert (folder / "metrics.json").is_file()
+
+
+@pytest.mark.slow
+def test_jacreg_run_with_the_worker_writes_the_folder_it_writes_without(write_config, tmp_path,
+                                                                       monkeypatch):
+    from click.testing import CliRunner
+
+    from jacreg.cli import main
+
+    from .conftest import FAST, sample_paths
+
+    config = str(write_config({**sample_paths("phantom_rot05"), **FAST}))
+    monkeypatch.setattr(worker_module, "MIN_PIXELS", 1)  # a worker for the 32 px pair too
+    started = []
+
+    def start_workers(count):
+        started.extend(worker_module.start_workers(count))
+        return started[-count:] if count else []
+
+    monkeypatch.setattr("jacreg.run.start_workers", start_workers)
+    folders = {}
+    for setting in ("1", "0"):
+        monkeypatch.setenv(worker_module.ENVIRONMENT, setting)
+        folders[setting] = tmp_path / f"out{setting}"
+        ran = CliRunner().invoke(main, ["run", config, "-o", str(folders[setting]), "-q"])
+        assert ran.exit_code == 0 and ran.output == "", ran.output
+    assert len(started) == 1  # one worker, for the first run only
+    log = (folders["1"] / "run.log").read_text()
+    assert "picture worker" not in log  # drawn by the worker, not by the fallback
+    pictures = sorted(p.name for p in folders["0"].glob("*.png"))
+    assert sorted(p.name for p in folders["1"].glob("*.png")) == pictures
+    assert set(pictures) >= PICTURES_ALL | DATA_PNGS
+    for name in pictures:
+        assert (folders["1"] / name).read_bytes() == (folders["0"] / name).read_bytes(), name
