@@ -107,6 +107,7 @@ class PictureWorker:
     part, parts = 0, 1
 
     def __init__(self) -> None:
+        self._finished = False  # it replied "done": it and its fork have exited or will
         # a fresh interpreter on this module (not multiprocessing's spawn, which would run
         # the main script again in the child: ``python -m jacreg`` has no __main__ guard)
         package_root = str(Path(__file__).resolve().parents[2])
@@ -157,19 +158,25 @@ class PictureWorker:
         try:
             status, payload, caught = pickle.load(self._process.stdout)
         except Exception as exc:  # noqa: BLE001 - EOF (it died) or a garbled reply
-            code = self._process.wait()
+            self.stop()
+            code = self._process.returncode
             raise WorkerGone(f"it ended with exit status {code}" if code
                              else f"{type(exc).__name__}: {exc}") from None
         for category, message in caught:
             warnings.warn(message, category, stacklevel=2)
         if status != "done":
             raise WorkerGone(payload)
+        self._finished = True
         return payload
 
     def stop(self) -> None:
-        """Kill the worker (and its fork) if it still runs, wait for it; safe to repeat."""
-        if self._process.poll() is None:
-            # its own process group (start_new_session): the fork that draws a part goes too
+        """Kill the worker and its fork unless they finished the job, wait; safe to repeat.
+
+        The fork may outlive a worker killed from outside: its process group
+        (``start_new_session``; the group's id stays reserved while it has a
+        member) is killed, so nothing of it writes into the folder afterwards.
+        """
+        if not self._finished:
             with contextlib.suppress(OSError):
                 os.killpg(self._process.pid, signal.SIGKILL)
         self._process.wait()
@@ -292,3 +299,5 @@ def _serve() -> None:
 
 if __name__ == "__main__":
     _serve()
+    sys.stderr.flush()
+    os._exit(0)  # the pictures are written and closed: skip the interpreter's slow teardown
