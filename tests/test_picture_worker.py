@@ -54,6 +54,12 @@ def test_a_worker_is_for_large_enough_images(monkeypatch):
     assert worker_count((512, 512), "all") == 0
 
 
+def test_no_worker_where_no_process_can_start(monkeypatch):
+    monkeypatch.setattr(worker_module.sys, "executable", "/nonexistent/python")
+    assert PictureWorker.start() is None
+    assert worker_module.start_workers(1) == []  # and the pictures are drawn in-process
+
+
 def test_two_parts_share_the_pictures_without_overlap():
     from jacreg.report.pictures import in_part, picture_jobs
 

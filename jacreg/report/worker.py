@@ -122,8 +122,8 @@ class PictureWorker:
         """A started worker, or ``None`` where a process cannot be started here."""
         try:
             return cls()
-        except (OSError, ValueError, subprocess.SubprocessError):
-            return None
+        except (OSError, ValueError, TypeError, subprocess.SubprocessError):
+            return None  # no interpreter to start (sys.executable empty), no processes left
 
     @property
     def pid(self) -> int:
