@@ -82,8 +82,9 @@ def run_experiment(
         Show a progress bar on stderr.
     picture_worker : bool
         Draw the pictures in a worker process started before the registration
-        (:mod:`jacreg.report.worker`; what ``jacreg run`` does for images of at least
-        128 x 128 px). Off by default: the library starts no process of its own.
+        (:mod:`jacreg.report.worker`; what ``jacreg run`` does for images of 128 x 128
+        to 2048 x 2048 px when a core is free). Off by default: the library starts no
+        process of its own.
 
     Returns
     -------

@@ -44,13 +44,30 @@ def worker():
 
 
 
-def test_a_worker_is_for_large_enough_images(monkeypatch):
+@pytest.fixture
+def idle(monkeypatch):
+    """An idle machine of 2 cores, whatever the test machine's load."""
+    monkeypatch.setattr(worker_module.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (0.2, 0.2, 0.2))
+
+
+def test_a_worker_is_for_large_enough_images(monkeypatch, idle):
     monkeypatch.delenv(worker_module.ENVIRONMENT, raising=False)
     assert worker_count((128, 128), "all") == worker_count((1000, 20), "basic") == 1
     assert worker_count((127, 128), "all") == 0  # a registration too short to hide its start
     assert worker_count((512, 512), "none") == 0  # nothing to draw
     assert worker_count((2049, 2048), "all") == 0  # a copy of the result costs too much
     monkeypatch.setenv(worker_module.ENVIRONMENT, "0")
+    assert worker_count((512, 512), "all") == 0
+
+
+def test_no_worker_when_no_core_is_free(monkeypatch, idle):
+    monkeypatch.delenv(worker_module.ENVIRONMENT, raising=False)
+    assert worker_module.core_free()
+    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (1.2, 0.2, 0.2))
+    assert worker_module.core_free()  # the registration's core and a free one
+    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (1.6, 3.0, 3.0))
+    assert not worker_module.core_free()
     assert worker_count((512, 512), "all") == 0
 
 
@@ -128,7 +145,7 @@ def test_a_worker_that_dies_leaves_the_pictures_to_the_main_process(tmp_path, wo
         worker.failures()
 
 
-def test_run_experiment_starts_no_worker_unless_asked(write_config, tmp_path, monkeypatch):
+def test_run_experiment_starts_no_worker_unless_asked(write_config, tmp_path, monkeypatch, idle):
     from jacreg.run import run_experiment
 
     from .conftest import FAST, sample_paths
@@ -147,7 +164,7 @@ def test_run_experiment_starts_no_worker_unless_asked(write_config, tmp_path, mo
 
 @pytest.mark.slow
 def test_jacreg_run_with_the_worker_writes_the_folder_it_writes_without(write_config, tmp_path,
-                                                                       monkeypatch):
+                                                                       monkeypatch, idle):
     from click.testing import CliRunner
 
     from jacreg.cli import main

@@ -62,13 +62,37 @@ def worker_count(shape: tuple[int, ...], pictures: str) -> int:
     """How many workers (0 or 1) a run of images of ``shape`` drawing ``pictures`` should use.
 
     None for images of fewer than :data:`MIN_PIXELS` or more than :data:`MAX_PIXELS`
-    pixels, ``output.pictures: none`` or ``JACREG_PICTURE_WORKER=0``.
+    pixels, ``output.pictures: none``, ``JACREG_PICTURE_WORKER=0``, or when no core is
+    free (:func:`core_free`).
     """
     pixels = int(shape[0]) * int(shape[1])
     if (os.environ.get(ENVIRONMENT, "") == "0" or pictures == "none"
-            or not MIN_PIXELS <= pixels <= MAX_PIXELS):
+            or not MIN_PIXELS <= pixels <= MAX_PIXELS or not core_free()):
         return 0
     return 1
+
+
+#: A core counts as free while the 1-minute load average stays this far below the cores.
+FREE_CORE = 0.5
+
+
+def core_free() -> bool:
+    """Whether a core is free for a worker: load average below the cores less :data:`FREE_CORE`.
+
+    A worker pays only beside the registration, on a core nothing else wants: on a
+    busy machine its start (about a second of CPU) and its drawing compete with the
+    registration and with each other, and the whole command took longer than
+    drawing in one process (measured at a load of 3.7 on 2 cores).
+    """
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return False  # not known: stay in one process
+    return load < cores - FREE_CORE
 
 
 def start_workers(count: int) -> list[PictureWorker]:
