@@ -69,6 +69,9 @@ def test_no_worker_when_no_core_is_free(monkeypatch, idle):
     monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (1.6, 3.0, 3.0))
     assert not worker_module.core_free()
     assert worker_count((512, 512), "all") == 0
+    monkeypatch.setenv(worker_module.ENVIRONMENT, "1")  # whatever the load
+    assert worker_count((512, 512), "all") == 1
+    assert worker_count((64, 64), "all") == 0  # but not for small images
 
 
 def test_no_worker_where_no_process_can_start(monkeypatch):

@@ -50,7 +50,8 @@ MIN_PIXELS = 128 * 128
 #: Images with more pixels than this draw their pictures in the main process: the copy of
 #: the result sent to a worker would cost more memory than the seconds it saves are worth.
 MAX_PIXELS = 2048 * 2048
-#: Environment variable that turns the worker off when set to ``0``.
+#: Environment variable: ``0`` turns the worker off, ``1`` ignores the load (see
+#: :func:`worker_count`), unset decides by size and load.
 ENVIRONMENT = "JACREG_PICTURE_WORKER"
 
 
@@ -63,11 +64,13 @@ def worker_count(shape: tuple[int, ...], pictures: str) -> int:
 
     None for images of fewer than :data:`MIN_PIXELS` or more than :data:`MAX_PIXELS`
     pixels, ``output.pictures: none``, ``JACREG_PICTURE_WORKER=0``, or when no core is
-    free (:func:`core_free`).
+    free (:func:`core_free`; ``JACREG_PICTURE_WORKER=1`` skips this check, for A/B
+    timings).
     """
+    setting = os.environ.get(ENVIRONMENT, "")
     pixels = int(shape[0]) * int(shape[1])
-    if (os.environ.get(ENVIRONMENT, "") == "0" or pictures == "none"
-            or not MIN_PIXELS <= pixels <= MAX_PIXELS or not core_free()):
+    if (setting == "0" or pictures == "none" or not MIN_PIXELS <= pixels <= MAX_PIXELS
+            or (setting != "1" and not core_free())):
         return 0
     return 1
 
