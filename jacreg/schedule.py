@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import cv2
 import numpy as np
 
 from .config import RunConfig, blur_schedule, core_settings
@@ -41,6 +42,7 @@ from .core.pyramid import (
     blur_settings,
     downsample,
     information_scale,
+    level_blur,
     level_factor,
     level_settings,
     level_shape,
@@ -205,27 +207,25 @@ def run_schedule(
     positions = None  # node positions on the current level's grid
     ends: list[CycleEnd] = []
     first = None
-    quiet = 0  # consecutive quiet cycles (:func:`quiet_cycle`)
-    apply_to = config.preprocess.blur.apply_to
-    ladders = [BlurLadder(image) if apply_to in ("both", which) else None
-               for image, which in zip(diffused, ("reference", "matching"), strict=True)]
+    quiet = 0  # consecutive quiet cycles (:func:`quiet_cycle`) on the current level
+    quiet_level = None  # the factor of the level those quiet cycles ran on
+    pairs = CyclePairs(diffused, config.preprocess.blur.apply_to,
+                       core.multiscale.blur_on_level)
     for index, blur in enumerate(schedule):
-        if quiet >= QUIET_CYCLES and index < len(schedule) - 1:
-            ends[-1].skipped.append(blur)  # the mesh no longer moves: on to the last cycle
-            factor = level_factor(blur, shape, core.multiscale)  # the level it would have had
+        factor = level_factor(blur, shape, core.multiscale)
+        if (quiet >= QUIET_CYCLES and index < len(schedule) - 1
+                and skip_ahead(quiet_level, factor)):
+            ends[-1].skipped.append(blur)  # the mesh no longer moves: on to the next level
             _reporter(callback, index, len(schedule), blur, factor)(Stage.CYCLE_SKIPPED)
             continue
         later = max(schedule[index + 1:], default=0)  # what the next cycles may still need
-        pre = tuple(image if ladder is None else ladder.blurred(blur, later)
-                    for image, ladder in zip(diffused, ladders, strict=True))
-        factor = level_factor(blur, shape, core.multiscale)
         level = level_shape(shape, factor)
+        pre, small = pairs.cycle(blur, later, factor, level)
         settings = level_settings(cycle_settings(config, blur, shape), factor)
         if core.multiscale.scale_step:
             settings = replace(settings, step=settings.step * level_step_gain(shape, factor))
-        fields = reference_fields(downsample(pre[0], level), settings,
-                                  level_mask(masks[0], level))
-        nodes = node_features(downsample(pre[1], level), settings,
+        fields = reference_fields(small[0], settings, level_mask(masks[0], level))
+        nodes = node_features(small[1], settings,
                               information_scale(settings, factor), level_mask(masks[1], level))
         positions = (identity_positions(level) if positions is None
                      else resample_positions(positions, level))
@@ -238,8 +238,8 @@ def run_schedule(
         )
         if first is None:
             first = ((cycle.det_initial, cycle.decomposition_initial) if factor == 1
-                     else _full_size_state(pre, identity_positions(shape), config, blur,
-                                           masks)[2:])
+                     else _full_size_state(pairs.picture(pre, blur), identity_positions(shape),
+                                           config, blur, masks)[2:])
         ends.append(CycleEnd(
             blur, resample_positions(cycle.positions, shape), cycle.records,
             cycle.stop_reason, cycle.optimize_time_s,
@@ -249,12 +249,16 @@ def run_schedule(
             downsample=factor,
         ))
         positions = cycle.positions
-        quiet = quiet + 1 if quiet_cycle(cycle, factor, core.multiscale.skip_quiet) else 0
+        if factor != quiet_level:  # a new level: its quiet cycles count from zero
+            quiet, quiet_level = 0, factor
+        quiet = quiet + 1 if quiet_cycle(cycle, factor, core.multiscale.skip_quiet,
+                                         core.multiscale.skip_quiet_levels) else 0
         if len(ends) > 1:  # only the newest end is needed in memory
             ends[-2].positions = spilled(ends[-2].positions)
         report(Stage.CYCLE_END)
     det_final, last = cycle.det_final, cycle.decomposition_final
     if factor > 1:  # a schedule that ends blurred: the last state and fields at full size
+        pre = pre if pre is not None else pairs.full_size(blur, 0)
         fields, nodes, det_final, last = _full_size_state(pre, ends[-1].positions, config, blur,
                                                           masks)
         # the last cycle's classes and crossings as the full-size mesh has them
@@ -272,18 +276,84 @@ def run_schedule(
 QUIET_CYCLES = 2
 
 
-def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int) -> bool:
-    """Whether a cycle ended quiet: at full size, by ``no-net-motion``, within ``skip_quiet``.
+def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int,
+                levels: bool = False) -> bool:
+    """Whether a cycle ended quiet: by ``no-net-motion`` within ``skip_quiet`` iterations.
 
     Such a cycle's nodes stepped back and forth in place from its first checks on
     (``stop.net_tol``): the next cycles, a few blur passes sharper, start where it
     ended and, on a default run, end the same way after as few iterations, each
-    costing a full-size preprocessing and evaluation for no motion. After
-    :data:`QUIET_CYCLES` of them in a row the schedule goes straight to its last
-    cycle (``multiscale.skip_quiet``; 0 = never).
+    costing a preprocessing and evaluation for no motion. After
+    :data:`QUIET_CYCLES` of them in a row on one level the schedule skips ahead
+    (:func:`skip_ahead`; ``multiscale.skip_quiet``; 0 = never). Only full-size
+    cycles count unless ``levels`` (``multiscale.skip_quiet_levels``): then a
+    downsampled cycle counts too, for its own level.
     """
-    return (skip_quiet > 0 and factor == 1 and cycle.stop_reason == "no-net-motion"
-            and cycle.iterations <= skip_quiet)
+    return (skip_quiet > 0 and (factor == 1 or levels)
+            and cycle.stop_reason == "no-net-motion" and cycle.iterations <= skip_quiet)
+
+
+def skip_ahead(quiet_level: int | None, factor: int) -> bool:
+    """Whether a cycle of level ``factor`` is skipped after quiet cycles on ``quiet_level``.
+
+    A downsampled level that has gone quiet would not gain from more cycles on it
+    either: the schedule skips the rest of that level and goes on with the first
+    cycle of the next (finer) one, which sees detail the quiet level could not.
+    After quiet full-size cycles every cycle but the last is skipped.
+    """
+    return quiet_level == 1 or factor == quiet_level
+
+
+class CyclePairs:
+    """The preprocessed pair as each cycle sees it, at full size and on the cycle's level.
+
+    Blurred at full size by a :class:`BlurLadder` per blurred image and then
+    downsampled, or, for a downsampled cycle with ``on_level``
+    (``multiscale.blur_on_level``), downsampled first and blurred on the level
+    (:func:`jacreg.core.pyramid.level_blur`), so that no full-size pass is spent
+    on a cycle that never sees the full-size image.
+    """
+
+    def __init__(self, diffused: tuple[np.ndarray, np.ndarray], apply_to: str,
+                 on_level: bool) -> None:
+        self.diffused = diffused
+        self.blurred = [apply_to in ("both", which) for which in ("reference", "matching")]
+        self.ladders = [BlurLadder(image) if blurred else None
+                        for image, blurred in zip(diffused, self.blurred, strict=True)]
+        self.on_level = on_level
+        self.level_pair: tuple[int, tuple[np.ndarray, ...]] | None = None  # (factor, pair)
+
+    def full_size(self, blur: int, later: int) -> tuple[np.ndarray, np.ndarray]:
+        """The full-size pair at ``blur`` passes (``later``: the highest count still to come)."""
+        return tuple(image if ladder is None else ladder.blurred(blur, later)
+                     for image, ladder in zip(self.diffused, self.ladders, strict=True))
+
+    def cycle(self, blur: int, later: int, factor: int, level: tuple[int, int]
+              ) -> tuple[tuple[np.ndarray, np.ndarray] | None, tuple[np.ndarray, np.ndarray]]:
+        """``(full-size pair or None, level pair)`` of a cycle at ``blur`` on ``level``."""
+        if factor == 1 or not self.on_level:
+            pre = self.full_size(blur, later)
+            return pre, tuple(downsample(image, level) for image in pre)
+        if self.level_pair is None or self.level_pair[0] != factor:  # one level kept at a time
+            self.level_pair = (factor, tuple(downsample(image, level)
+                                             for image in self.diffused))
+        return None, tuple(level_blur(image, blur if blurred else 0, factor)
+                           for image, blurred in zip(self.level_pair[1], self.blurred,
+                                                     strict=True))
+
+    def picture(self, pre: tuple[np.ndarray, np.ndarray] | None,
+                blur: int) -> tuple[np.ndarray, np.ndarray]:
+        """The full-size pair for the first state's pictures (``jacobian.png``).
+
+        ``pre`` when the cycle had it; otherwise one Gaussian of the blur's width
+        ``sqrt(B / 2)`` per image, not ``B`` passes: only a picture reads it.
+        """
+        if pre is not None:
+            return pre
+        sigma = float(np.sqrt(blur / 2.0))
+        return tuple(cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+                     if blurred and blur > 0 else image
+                     for image, blurred in zip(self.diffused, self.blurred, strict=True))
 
 
 #: Blur passes between the checkpoints a :class:`BlurLadder` keeps.

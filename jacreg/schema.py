@@ -78,6 +78,18 @@ class MultiscaleConfig(_Section):
         "is quiet; after two quiet cycles in a row the schedule skips to its last cycle (the "
         "skipped blurs listed in metrics.json's cycles as skipped_blurs; 0 = off).",
     )
+    skip_quiet_levels: bool = Field(
+        True,
+        description="Count downsampled cycles for skip_quiet too: after two quiet cycles in a "
+        "row on a downsampled level the schedule skips the rest of that level (off: only "
+        "full-size cycles count).",
+    )
+    blur_on_level: bool = Field(
+        True,
+        description="Blur a downsampled cycle's pair on its level (the full-size passes' "
+        "variance, after the downsampling) instead of at full size before it; off: blur at "
+        "full size.",
+    )
     scale_step: bool = Field(
         True,
         description="On a downsampled cycle of an image over 256 px, grow optimize.step by "
@@ -290,7 +302,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "blur": {"count": 32},
         },
         "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False,
-                       "skip_quiet": 0, "scale_step": False},
+                       "skip_quiet": 0, "scale_step": False,
+                       "skip_quiet_levels": False, "blur_on_level": False},
         "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0,
                  "net_tol": 0.0, "net_tol_downsampled": False},
         "optimize": {

@@ -149,3 +149,41 @@ def test_the_records_median_is_numpys(size):
     with_nan = np.arange(7, dtype=np.float32)
     with_nan[2] = np.nan
     assert np.isnan(median_of(with_nan))
+
+
+LEVELS = [64, 48, 40, 32, 8, 4, 0]  # on 64 px: factor 2 down to blur 32, then full size
+
+
+@pytest.fixture
+def smooth_pair_64(smooth_pair):
+    """The smooth pair at 64 px, large enough for a downsampled level (32 nodes a side)."""
+    return tuple(cv2.resize(im, (64, 64), interpolation=cv2.INTER_LINEAR) for im in smooth_pair)
+
+
+@pytest.mark.parametrize("levels, ran, skipped", [
+    (True, [64, 48, 8, 4, 0], [[], [40, 32], [], [], []]),  # /2 skipped to full size
+    (False, LEVELS, [[]] * len(LEVELS)),  # only full-size cycles count (two here, then the last)
+])
+def test_a_quiet_downsampled_level_skips_to_the_next_level(smooth_pair_64, levels, ran, skipped):
+    config = resolve({}, {"multiscale.schedule": LEVELS, "prealign": "none",
+                          "multiscale.skip_quiet_levels": levels})
+    events = []
+    outcome = run_schedule(*smooth_pair_64, config, solver=_quiet_solver, callback=events.append)
+    assert [c.blur for c in outcome.cycles] == ran
+    assert [c.downsample for c in outcome.cycles] == [2 if b >= 32 else 1 for b in ran]
+    assert [c.skipped for c in outcome.cycles] == skipped
+    ends = [e for e in events if e.stage in (Stage.CYCLE_END, Stage.CYCLE_SKIPPED)]
+    assert [e.blur for e in ends] == LEVELS  # every blur is reported, run or skipped
+
+
+def test_quiet_levels_count_downsampled_cycles_and_the_thesis_pins_them_off(smooth_pair):
+    from jacreg.schedule import skip_ahead
+
+    outcome, _ = _schedule(smooth_pair, **{"multiscale.skip_quiet": 0})
+    cycle = outcome.cycles[0]
+    assert quiet_cycle(cycle, 2, 12, levels=True) and not quiet_cycle(cycle, 2, 12)
+    assert not quiet_cycle(cycle, 2, 2, levels=True)  # stopped later than skip_quiet
+    assert skip_ahead(4, 4) and not skip_ahead(4, 2)  # the rest of the quiet level only
+    assert skip_ahead(1, 1) and not skip_ahead(None, 1)  # full size: on to the last cycle
+    assert resolve({}, {}).multiscale.skip_quiet_levels is True
+    assert resolve({"preset": "thesis"}, {}).multiscale.skip_quiet_levels is False

@@ -346,6 +346,24 @@ def shift_by_identity(vectors: np.ndarray, sign: int) -> np.ndarray:
     return vectors
 
 
+def clip_near_identity(target: np.ndarray, fraction: float) -> np.ndarray:
+    """Clip ``(H, W, 2)`` targets in place to ``fraction * max(H, W)`` px from the nodes' pixels.
+
+    The values of :func:`jacreg.core.similarity.clip_displacement`
+    (``optimize.max_displacement``), with the identity broadcast from two ranges
+    as in :func:`shift_by_identity`: that function builds an ``(H, W)`` grid of
+    each coordinate on every call, 7 % of a default 2048 px run when called
+    every iteration.
+    """
+    h, w = target.shape[:2]
+    bound = np.float32(fraction * max(h, w))
+    cols = np.arange(w, dtype=np.float32)[None, :]
+    rows = np.arange(h, dtype=np.float32)[:, None]
+    for axis, origin in ((0, cols), (1, rows)):
+        np.clip(target[..., axis], origin - bound, origin + bound, out=target[..., axis])
+    return target
+
+
 def resample_displacement(displacement: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """A ``(h, w, 2)`` displacement field (px of its grid) on a grid of ``shape``, in its px.
 

@@ -24,7 +24,7 @@ import numpy as np
 from ..errors import RunError
 from . import kernels
 from .couplings import coupling_of
-from .mesh import fold_guard, shift_by_identity
+from .mesh import clip_near_identity, fold_guard, shift_by_identity
 from .nullset import Decomposition, count_crossings, decompose
 from .nullset import count_regions as region_count
 from .objectives import (
@@ -40,7 +40,6 @@ from .objectives import (
 from .regularizers import clip_inside, regularizer_of, smooth_field
 from .sampling import as_complex, as_vectors, row_bands
 from .settings import StepSettings, StopSettings
-from .similarity import clip_displacement
 
 
 def damping_weight(cost: np.ndarray, d_ref: float) -> np.ndarray:
@@ -503,7 +502,7 @@ def node_velocity(
     if config.keep_inside:
         target = clip_inside(target)
     if config.max_displacement > 0:
-        target = clip_displacement(target, config.max_displacement)
+        target = clip_near_identity(target, config.max_displacement)
     velocity = np.subtract(target, positions, out=target)
     if config.fold_guard:
         velocity = fold_guard(positions, velocity)

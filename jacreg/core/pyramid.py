@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from .objectives import objective_of
+from .preprocess import gaussian_blur
 from .settings import MultiscaleSettings, StepSettings, StopSettings
 
 #: A coarse mesh keeps at least this many nodes along its shorter side.
@@ -166,3 +167,29 @@ def downsample(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
 
 
+
+
+#: Variance (px^2 per axis) of one pass of the 3x3 Gaussian, OpenCV's [1, 2, 1] / 4.
+PASS_VARIANCE = 0.5
+
+
+def level_blur(image: np.ndarray, blur: int, factor: int) -> np.ndarray:
+    """A level's image (already downsampled by ``factor``) blurred as ``blur`` full-size passes.
+
+    ``blur`` passes of the 3x3 Gaussian have variance ``B / 2`` px^2, which is
+    ``B / (2 f^2)`` level px^2: whole passes of the same kernel on the level, and
+    one 3-tap pass ``[a, 1 - 2a, a]`` (variance ``2a``) for the remainder, so the
+    variance is exact. Blurring and area averaging commute up to the kernels'
+    shapes, so this is the full-size blur followed by :func:`downsample` to
+    within a small fraction of the image's contrast, at ``f^4`` less cost: the
+    full-size passes were 17 % of a default 2048 px run, whose cycles at blur > 0
+    all run downsampled (``multiscale.blur_on_level``). float64, a new array.
+    """
+    variance = blur / (2.0 * factor ** 2)
+    passes = int(variance // PASS_VARIANCE)
+    out = gaussian_blur(image, passes)
+    rest = variance - passes * PASS_VARIANCE
+    if rest > 1e-12:
+        kernel = np.array([rest / 2, 1.0 - rest, rest / 2])
+        out = cv2.sepFilter2D(out, -1, kernel, kernel, borderType=cv2.BORDER_REPLICATE)
+    return out

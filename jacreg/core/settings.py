@@ -162,6 +162,8 @@ class MultiscaleSettings:
     downsample_sigma: float = 2.0
     skip_quiet: int = 12
     scale_step: bool = True
+    skip_quiet_levels: bool = True
+    blur_on_level: bool = True
 
     @classmethod
     def coerce(cls, source: Any) -> MultiscaleSettings:
