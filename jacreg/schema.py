@@ -90,6 +90,13 @@ class MultiscaleConfig(_Section):
         "variance, after the downsampling) instead of at full size before it; off: blur at "
         "full size.",
     )
+    finest_side: int = Field(
+        512, ge=0, le=1_000_000,
+        description="The finest mesh has at most this many nodes along the image's shorter "
+        "side (the image halved by powers of two for it, never under 32 nodes; the result "
+        "is resampled to full size; 0 = a node per pixel at the end); off in the thesis "
+        "preset.",
+    )
     scale_step: bool = Field(
         True,
         description="On a downsampled cycle of an image over 256 px, grow optimize.step by "
@@ -303,7 +310,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
         "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False,
                        "skip_quiet": 0, "scale_step": False,
-                       "skip_quiet_levels": False, "blur_on_level": False},
+                       "skip_quiet_levels": False, "blur_on_level": False,
+                       "finest_side": 0},
         "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0,
                  "net_tol": 0.0, "net_tol_downsampled": False},
         "optimize": {

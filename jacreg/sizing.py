@@ -32,6 +32,12 @@ from .errors import JacregNotice
 #: Seconds per node-iteration of a whole run, by mode (see the module docstring).
 SECONDS_PER_NODE_ITERATION = {"global": 280e-9, "local-rigid": 430e-9,
                               "local-non-rigid": 430e-9}
+#: Seconds per pixel of the pair outside the cycles (preprocessing, pre-alignment, the cycle
+#: ends resampled to full size, rendering, metrics). Above 512 px the finest mesh is coarser
+#: than the pixels (``multiscale.finest_side``), so this part dominates a large run: measured
+#: on the 2048 px scaling pair, about 4 us per pixel against 1.5 us in the cycles.
+SECONDS_PER_PIXEL = 4e-6
+
 #: Iterations a cycle typically runs before its patience rule stops it (measured: 21-25).
 TYPICAL_ITERATIONS = 25
 #: Peak resident bytes per node of a default run (benchmarks/results.md, 1024 px).
@@ -87,9 +93,10 @@ def estimate_run(shape: tuple[int, int], config: RunConfig) -> RunEstimate:
     per_iteration = SECONDS_PER_NODE_ITERATION.get(config.mode, max(
         SECONDS_PER_NODE_ITERATION.values()))
     node_iterations = sum(nodes) * typical
+    outside = shape[0] * shape[1] * SECONDS_PER_PIXEL
     return RunEstimate(
-        seconds=node_iterations * per_iteration,
-        seconds_at_most=sum(nodes) * config.stop.max_iterations * per_iteration,
+        seconds=node_iterations * per_iteration + outside,
+        seconds_at_most=sum(nodes) * config.stop.max_iterations * per_iteration + outside,
         peak_bytes=BYTES_PER_NODE * shape[0] * shape[1],
         node_iterations=node_iterations,
         cycles=len(schedule),

@@ -192,7 +192,7 @@ def test_level_choice_scales_with_the_image():
     from jacreg.core.pyramid import level_factor
     from jacreg.core.settings import MultiscaleSettings
 
-    levels = MultiscaleSettings()
+    levels = MultiscaleSettings(finest_side=0)  # the blur's choice alone (finest_side: below)
     schedule = range(64, -1, -4)  # the default linear schedule
     for side in (64, 128, 256):  # unchanged: the blur's own width picks the level
         assert [level_factor(b, (side, side), levels) for b in schedule] == [

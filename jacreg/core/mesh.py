@@ -408,17 +408,65 @@ def interpolate_on_mesh(values: np.ndarray, shape: tuple[int, int]) -> np.ndarra
         return cell, (x - cell).astype(np.float32)
 
     rows, t_all = coords(shape[0], h)
-    col, s = coords(shape[1], w)
-    right = np.minimum(col + 1, w - 1)
-    s = s[None, :, None]
+    cols, s = coords(shape[1], w)
+    factor = shape[0] // h
+    if (min(h, w) >= 2 and factor >= 2 and factor % 2 == 0 and values.shape[2] <= 4
+            and tuple(shape) == (h * factor, w * factor)):
+        return _interpolate_by_factor(np.asarray(values, np.float32), factor, rows, t_all,
+                                      cols, s)
     out = np.empty((*shape, *values.shape[2:]), np.float32)
     for band in row_bands(shape):  # bands keep the temporaries small at any size
-        row, t = rows[band, None], t_all[band, None, None]
-        down = np.minimum(row + 1, h - 1)
-        a, b = values[row, col[None, :]], values[row, right[None, :]]
-        c, e = values[down, right[None, :]], values[down, col[None, :]]
-        # in (a, b, c) where s >= t: a + s (b - a) + t (c - b); else in (a, c, e)
-        out[band] = np.where(s >= t, a + s * (b - a) + t * (c - b), a + t * (e - a) + s * (c - e))
+        out[band] = _on_triangles(values, rows[band], t_all[band], cols, s)
+    return out
+
+
+def _on_triangles(values: np.ndarray, rows: np.ndarray, t: np.ndarray, cols: np.ndarray,
+                  s: np.ndarray) -> np.ndarray:
+    """:func:`interpolate_on_mesh` at the fine pixels ``rows x cols``: cells and fractions."""
+    h, w = values.shape[:2]
+    row, t = rows[:, None], t[:, None, None]
+    right, down = np.minimum(cols + 1, w - 1)[None, :], np.minimum(row + 1, h - 1)
+    col, s = cols[None, :], s[None, :, None]
+    a, b = values[row, col], values[row, right]
+    c, e = values[down, right], values[down, col]
+    # in (a, b, c) where s >= t: a + s (b - a) + t (c - b); else in (a, c, e)
+    return np.where(s >= t, a + s * (b - a) + t * (c - b), a + t * (e - a) + s * (c - e))
+
+
+def _interpolate_by_factor(values: np.ndarray, factor: int, rows: np.ndarray, t: np.ndarray,
+                           cols: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """:func:`interpolate_on_mesh` onto a grid ``factor`` (even) times finer, by whole passes.
+
+    On a cell at fractions ``(s, t)`` the two triangles' interpolant is the
+    bilinear one plus ``D min(t (1 - s), s (1 - t))``, with the cell's
+    non-planarity ``D = a - b + c - e`` (the first term where ``s >= t``, the
+    second elsewhere). Inside the outer nodes that is OpenCV's bilinear resize
+    plus ``D`` repeated over each cell times one ``factor x factor`` pattern of
+    weights; the ``factor / 2`` pixels along each edge, beyond the outer nodes,
+    take the corner-by-corner formula (:func:`_on_triangles`). Gathering four
+    corners per fine pixel made the cycle ends' resampling 15 % of a default
+    2048 px run.
+    """
+    h, w, channels = values.shape
+    height, width, half = h * factor, w * factor, factor // 2
+    out = cv2.resize(values, (width, height), interpolation=cv2.INTER_LINEAR)
+    out = out.reshape(height, width, channels)  # OpenCV drops a single channel's axis
+    bend = values[:-1, :-1] - values[:-1, 1:] + values[1:, 1:] - values[1:, :-1]
+    # each cell's D over its factor x factor pixels (nearest: source floor(j / factor), exact)
+    bend = cv2.resize(bend, ((w - 1) * factor, (h - 1) * factor), interpolation=cv2.INTER_NEAREST)
+    bend = bend.reshape((h - 1) * factor, (w - 1) * factor, channels)
+    phase = (np.arange(factor, dtype=np.float32) + np.float32(0.5)) / np.float32(factor)
+    one = np.float32(1.0)
+    pattern = np.minimum(phase[:, None] * (one - phase[None, :]),
+                         phase[None, :] * (one - phase[:, None]))  # rows: t, columns: s
+    bend *= np.tile(pattern, (h - 1, w - 1))[..., None]
+    out[half:height - half, half:width - half] += bend
+    edge = np.r_[0:half, width - half:width]
+    for strip in (np.r_[0:half], np.r_[height - half:height]):
+        out[strip] = _on_triangles(values, rows[strip], t[strip], cols, s)
+    inner = np.arange(half, height - half)
+    out[half:height - half][:, edge] = _on_triangles(values, rows[inner], t[inner], cols[edge],
+                                                     s[edge])
     return out
 
 

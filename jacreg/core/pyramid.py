@@ -50,13 +50,23 @@ def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettin
 
     The largest ``f`` with ``level_sigma / f >= downsample_sigma`` and a coarse
     mesh of at least :data:`MIN_LEVEL_SIZE` nodes per side (:func:`level_sigma`:
-    the blur's width, scaled with images larger than :data:`SCALE_SIDE`).
+    the blur's width, scaled with images larger than :data:`SCALE_SIDE`), and at
+    least the ``f`` that leaves at most ``finest_side`` nodes along the shorter
+    side (``multiscale.finest_side``; 0: none; never under :data:`MIN_LEVEL_SIZE`)
+    at every blur: on the scaling
+    pairs, a finest mesh of 512 nodes gave EPE ratio 0.0053 at 1024 px (a node
+    per pixel: 0.0054) and 0.0054 at 2048 px (0.0105), with 256 nodes 0.0137.
     """
     if not multiscale.downsample:
         return 1
     sigma = level_sigma(blur, shape)
     factor = 1
     while (sigma / (2 * factor) >= multiscale.downsample_sigma
+           and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
+        factor *= 2
+    # a large image's field is smoothed over several pixels (the sigmas grow with the side,
+    # side_settings): a mesh finer than finest_side nodes across adds no accuracy
+    while (multiscale.finest_side and min(shape) // factor > multiscale.finest_side
            and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
         factor *= 2
     return factor

@@ -161,9 +161,10 @@ class MultiscaleSettings:
     downsample: bool = True
     downsample_sigma: float = 2.0
     skip_quiet: int = 12
-    scale_step: bool = True
     skip_quiet_levels: bool = True
     blur_on_level: bool = True
+    finest_side: int = 512
+    scale_step: bool = True
 
     @classmethod
     def coerce(cls, source: Any) -> MultiscaleSettings:
