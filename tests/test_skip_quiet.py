@@ -182,7 +182,11 @@ def test_quiet_levels_count_downsampled_cycles_and_the_thesis_pins_them_off(smoo
     outcome, _ = _schedule(smooth_pair, **{"multiscale.skip_quiet": 0})
     cycle = outcome.cycles[0]
     assert quiet_cycle(cycle, 2, 12, levels=True) and not quiet_cycle(cycle, 2, 12)
-    assert not quiet_cycle(cycle, 2, 2, levels=True)  # stopped later than skip_quiet
+    cycle.records[-1] = replace(cycle.records[-1], iteration=18)
+    assert quiet_cycle(cycle, 2, 12, levels=True)  # a coarse level: one window more (6)
+    assert not quiet_cycle(cycle, 1, 12, levels=True)
+    cycle.records[-1] = replace(cycle.records[-1], iteration=19)
+    assert not quiet_cycle(cycle, 2, 12, levels=True)  # later than that
     assert skip_ahead(4, 4) and not skip_ahead(4, 2)  # the rest of the quiet level only
     assert skip_ahead(1, 1) and not skip_ahead(None, 1)  # full size: on to the last cycle
     assert resolve({}, {}).multiscale.skip_quiet_levels is True
