@@ -213,8 +213,8 @@ def run_schedule(
                        core.multiscale.blur_on_level)
     for index, blur in enumerate(schedule):
         factor = level_factor(blur, shape, core.multiscale)
-        if (quiet >= QUIET_CYCLES and index < len(schedule) - 1
-                and skip_ahead(quiet_level, factor)):
+        needed = QUIET_CYCLES if quiet_level == 1 else QUIET_LEVEL_CYCLES
+        if quiet >= needed and index < len(schedule) - 1 and skip_ahead(quiet_level, factor):
             ends[-1].skipped.append(blur)  # the mesh no longer moves: on to the next level
             _reporter(callback, index, len(schedule), blur, factor)(Stage.CYCLE_SKIPPED)
             continue
@@ -275,6 +275,12 @@ def run_schedule(
 #: real set's mean EPE ratio (0.0790 -> 0.0817), after the second 0.0005 (within the noise).
 QUIET_CYCLES = 2
 
+#: Quiet cycles in a row after which the schedule skips the rest of a downsampled level. One:
+#: against two, 10 % less CPU time on the 256 px scaling pair and 8 % at 512 px (A/B), EPE ratio
+#: 0.0129 -> 0.0130 and 0.0062 -> 0.0064; record sets mono 0.0931 -> 0.0929, multi 0.3809
+#: both, real 0.0805 -> 0.0808 (within the noise).
+QUIET_LEVEL_CYCLES = 1
+
 
 def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int,
                 levels: bool = False) -> bool:
@@ -284,8 +290,9 @@ def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int,
     (``stop.net_tol``): the next cycles, a few blur passes sharper, start where it
     ended and, on a default run, end the same way after as few iterations, each
     costing a preprocessing and evaluation for no motion. After
-    :data:`QUIET_CYCLES` of them in a row on one level the schedule skips ahead
-    (:func:`skip_ahead`; ``multiscale.skip_quiet``; 0 = never). Only full-size
+    :data:`QUIET_CYCLES` of them in a row at full size, :data:`QUIET_LEVEL_CYCLES`
+    on a downsampled level, the schedule skips ahead (:func:`skip_ahead`;
+    ``multiscale.skip_quiet``; 0 = never). Only full-size
     cycles count unless ``levels`` (``multiscale.skip_quiet_levels``): then a
     downsampled cycle counts too, for its own level, within one net-motion window
     more (:data:`jacreg.core.optimizer.NET_WINDOW`): after the blur's step a coarse

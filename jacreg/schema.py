@@ -81,8 +81,8 @@ class MultiscaleConfig(_Section):
     skip_quiet_levels: bool = Field(
         True,
         description="Count downsampled cycles for skip_quiet too (within 6 iterations more): "
-        "after two quiet cycles in a row on a downsampled level the schedule skips the rest "
-        "of that level (off: only full-size cycles count).",
+        "after a quiet cycle on a downsampled level the schedule skips the rest of that "
+        "level (off: only full-size cycles count).",
     )
     blur_on_level: bool = Field(
         True,

@@ -13,7 +13,7 @@ import pytest
 
 from jacreg.config import resolve
 from jacreg.core.optimizer import run_cycle
-from jacreg.schedule import QUIET_CYCLES, Stage, quiet_cycle, run_schedule
+from jacreg.schedule import QUIET_CYCLES, QUIET_LEVEL_CYCLES, Stage, quiet_cycle, run_schedule
 
 SCHEDULE = [12, 8, 6, 4, 2, 0]
 
@@ -161,7 +161,7 @@ def smooth_pair_64(smooth_pair):
 
 
 @pytest.mark.parametrize("levels, ran, skipped", [
-    (True, [64, 48, 8, 4, 0], [[], [40, 32], [], [], []]),  # /2 skipped to full size
+    (True, [64, 8, 4, 0], [[48, 40, 32], [], [], []]),  # /2 skipped to full size
     (False, LEVELS, [[]] * len(LEVELS)),  # only full-size cycles count (two here, then the last)
 ])
 def test_a_quiet_downsampled_level_skips_to_the_next_level(smooth_pair_64, levels, ran, skipped):
@@ -174,6 +174,7 @@ def test_a_quiet_downsampled_level_skips_to_the_next_level(smooth_pair_64, level
     assert [c.skipped for c in outcome.cycles] == skipped
     ends = [e for e in events if e.stage in (Stage.CYCLE_END, Stage.CYCLE_SKIPPED)]
     assert [e.blur for e in ends] == LEVELS  # every blur is reported, run or skipped
+    assert QUIET_LEVEL_CYCLES == 1  # one quiet cycle ends a downsampled level
 
 
 def test_quiet_levels_count_downsampled_cycles_and_the_thesis_pins_them_off(smooth_pair):
