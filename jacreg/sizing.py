@@ -34,8 +34,8 @@ SECONDS_PER_NODE_ITERATION = {"global": 280e-9, "local-rigid": 430e-9,
                               "local-non-rigid": 430e-9}
 #: Seconds per pixel of the pair outside the cycles (preprocessing, pre-alignment, the cycle
 #: ends resampled to full size, rendering, metrics). Above 512 px the finest mesh is coarser
-#: than the pixels (``multiscale.finest_side``), so this part dominates a large run: measured
-#: on the 2048 px scaling pair, about 4 us per pixel against 1.5 us in the cycles.
+#: than the pixels (``multiscale.finest_side``), so this part dominates a large run: on the
+#: 2048 px scaling pair (load average 3) about 4.5 us per pixel, against 2 us in the cycles.
 SECONDS_PER_PIXEL = 4e-6
 
 #: Iterations a cycle typically runs before its patience rule stops it (measured: 21-25).
