@@ -78,6 +78,25 @@ class MultiscaleConfig(_Section):
         "is quiet; after two quiet cycles in a row the schedule skips to its last cycle (the "
         "skipped blurs listed in metrics.json's cycles as skipped_blurs; 0 = off).",
     )
+    skip_quiet_levels: bool = Field(
+        True,
+        description="Count downsampled cycles for skip_quiet too (within 6 iterations more): "
+        "after a quiet cycle on a downsampled level the schedule skips the rest of that "
+        "level (off: only full-size cycles count).",
+    )
+    blur_on_level: bool = Field(
+        True,
+        description="Blur a downsampled cycle's pair on its level (the full-size passes' "
+        "variance, after the downsampling) instead of at full size before it; off: blur at "
+        "full size.",
+    )
+    finest_side: int = Field(
+        512, ge=0, le=1_000_000,
+        description="The finest mesh has at most this many nodes along the image's shorter "
+        "side (the image halved by powers of two for it, never under 32 nodes; the result "
+        "is resampled to full size; 0 = a node per pixel at the end); off in the thesis "
+        "preset.",
+    )
     scale_step: bool = Field(
         True,
         description="On a downsampled cycle of an image over 256 px, grow optimize.step by "
@@ -290,7 +309,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             "blur": {"count": 32},
         },
         "multiscale": {"enabled": True, "schedule": "linear", "step": None, "downsample": False,
-                       "skip_quiet": 0, "scale_step": False},
+                       "skip_quiet": 0, "scale_step": False,
+                       "skip_quiet_levels": False, "blur_on_level": False,
+                       "finest_side": 0},
         "stop": {"patience": 10, "max_iterations": 500, "tol": 1e-3, "stall": 0,
                  "net_tol": 0.0, "net_tol_downsampled": False},
         "optimize": {

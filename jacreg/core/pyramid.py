@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from .objectives import objective_of
+from .preprocess import gaussian_blur
 from .settings import MultiscaleSettings, StepSettings, StopSettings
 
 #: A coarse mesh keeps at least this many nodes along its shorter side.
@@ -49,13 +50,23 @@ def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettin
 
     The largest ``f`` with ``level_sigma / f >= downsample_sigma`` and a coarse
     mesh of at least :data:`MIN_LEVEL_SIZE` nodes per side (:func:`level_sigma`:
-    the blur's width, scaled with images larger than :data:`SCALE_SIDE`).
+    the blur's width, scaled with images larger than :data:`SCALE_SIDE`), and at
+    least the ``f`` that leaves at most ``finest_side`` nodes along the shorter
+    side (``multiscale.finest_side``; 0: none; never under :data:`MIN_LEVEL_SIZE`)
+    at every blur: on the scaling
+    pairs, a finest mesh of 512 nodes gave EPE ratio 0.0053 at 1024 px (a node
+    per pixel: 0.0054) and 0.0054 at 2048 px (0.0105), with 256 nodes 0.0137.
     """
     if not multiscale.downsample:
         return 1
     sigma = level_sigma(blur, shape)
     factor = 1
     while (sigma / (2 * factor) >= multiscale.downsample_sigma
+           and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
+        factor *= 2
+    # a large image's field is smoothed over several pixels (the sigmas grow with the side,
+    # side_settings): a mesh finer than finest_side nodes across adds no accuracy
+    while (multiscale.finest_side and min(shape) // factor > multiscale.finest_side
            and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
         factor *= 2
     return factor
@@ -166,3 +177,29 @@ def downsample(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
 
 
+
+
+#: Variance (px^2 per axis) of one pass of the 3x3 Gaussian, OpenCV's [1, 2, 1] / 4.
+PASS_VARIANCE = 0.5
+
+
+def level_blur(image: np.ndarray, blur: int, factor: int) -> np.ndarray:
+    """A level's image (already downsampled by ``factor``) blurred as ``blur`` full-size passes.
+
+    ``blur`` passes of the 3x3 Gaussian have variance ``B / 2`` px^2, which is
+    ``B / (2 f^2)`` level px^2: whole passes of the same kernel on the level, and
+    one 3-tap pass ``[a, 1 - 2a, a]`` (variance ``2a``) for the remainder, so the
+    variance is exact. Blurring and area averaging commute up to the kernels'
+    shapes, so this is the full-size blur followed by :func:`downsample` to
+    within a small fraction of the image's contrast, at ``f^4`` less cost: the
+    full-size passes were 17 % of a default 2048 px run, whose cycles at blur > 0
+    all run downsampled (``multiscale.blur_on_level``). float64, a new array.
+    """
+    variance = blur / (2.0 * factor ** 2)
+    passes = int(variance // PASS_VARIANCE)
+    out = gaussian_blur(image, passes)
+    rest = variance - passes * PASS_VARIANCE
+    if rest > 1e-12:
+        kernel = np.array([rest / 2, 1.0 - rest, rest / 2])
+        out = cv2.sepFilter2D(out, -1, kernel, kernel, borderType=cv2.BORDER_REPLICATE)
+    return out

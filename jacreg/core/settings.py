@@ -161,6 +161,9 @@ class MultiscaleSettings:
     downsample: bool = True
     downsample_sigma: float = 2.0
     skip_quiet: int = 12
+    skip_quiet_levels: bool = True
+    blur_on_level: bool = True
+    finest_side: int = 512
     scale_step: bool = True
 
     @classmethod
