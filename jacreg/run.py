@@ -106,8 +106,10 @@ def run_experiment(
     with staged_folder(folder, force=force, inputs=inputs) as staging:
         log, handler = _logger(staging / "run.log")
         # started first, so that they import matplotlib while the registration runs
-        workers = start_workers(worker_count(reference.shape, config.output.pictures)
-                                if picture_worker else 0)
+        wanted = worker_count(reference.shape, config.output.pictures) if picture_worker else 0
+        workers = start_workers(wanted)
+        if len(workers) < wanted:
+            log.info("the picture worker could not be started: pictures drawn in this process")
         try:
             log.info("jacreg %s on Python %s (%s)", __version__, platform.python_version(),
                      platform.machine())

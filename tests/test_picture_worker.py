@@ -43,7 +43,6 @@ def worker():
     started.stop()
 
 
-
 @pytest.fixture
 def idle(monkeypatch):
     """An idle machine of 2 cores, whatever the test machine's load."""
@@ -197,3 +196,26 @@ def test_jacreg_run_with_the_worker_writes_the_folder_it_writes_without(write_co
     assert set(pictures) >= PICTURES_ALL | DATA_PNGS
     for name in pictures:
         assert (folders["1"] / name).read_bytes() == (folders["0"] / name).read_bytes(), name
+
+
+@pytest.mark.slow
+def test_the_worker_imports_the_main_process_jacreg_not_one_in_the_working_folder(
+        tmp_path, monkeypatch):
+    # a `jacreg` folder where the user runs the command (an older checkout, say) would come
+    # first on the worker's path under `python -m`: the worker must take the package the main
+    # process runs, and say nothing on the user's screen either way
+    decoy = tmp_path / "jacreg"
+    decoy.mkdir()
+    (decoy / "__init__.py").write_text("raise ImportError('the decoy jacreg was imported')\n")
+    monkeypatch.chdir(tmp_path)
+    result = synthetic_result(24, "basic")
+    folder = tmp_path / "out"
+    folder.mkdir()
+    worker = PictureWorker.start()
+    try:
+        worker.submit(job(folder, result))
+        assert worker.failures() == []  # WorkerGone if it imported the decoy and died
+    finally:
+        worker.stop()
+        worker.stop()  # safe to repeat: the reaped worker's group is not signalled again
+    assert {p.name for p in folder.iterdir()} >= {"sad.png"}

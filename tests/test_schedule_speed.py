@@ -13,21 +13,23 @@ from jacreg.core.optimizer import run_cycle
 from jacreg.core.preprocess import gaussian_blur
 from jacreg.core.pyramid import downsample, level_blur, level_factor
 from jacreg.core.settings import MultiscaleSettings
-from jacreg.core.similarity import clip_displacement
 from jacreg.schedule import run_schedule
 
 
 @pytest.mark.parametrize("shape, fraction", [((17, 29), 0.25), ((40, 12), 0.05), ((8, 8), 0.0)])
-def test_the_broadcast_clip_gives_clip_displacements_values(shape, fraction):
+def test_the_broadcast_clip_gives_the_full_grids_values(shape, fraction):
     rng = np.random.default_rng(sum(shape))
     target = identity_positions(shape) + rng.normal(0, 6, (*shape, 2)).astype(np.float32)
-    expected = clip_displacement(target.copy(), fraction)
+    # the reference: each coordinate's whole (H, W) grid, as the clip was first written
+    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
+    bound = np.float32(fraction * max(shape))
+    expected = np.stack([np.clip(target[..., 0], cols - bound, cols + bound),
+                         np.clip(target[..., 1], rows - bound, rows + bound)], axis=-1)
     got = clip_near_identity(target, fraction)
     assert got is target  # in place, as the optimizer uses it
     np.testing.assert_array_equal(got, expected)
     moved = np.abs(got - identity_positions(shape)).max()
     assert moved <= fraction * max(shape) + 1e-5
-
 
 
 @pytest.mark.parametrize("blur, factor", [(64, 4), (36, 2), (5, 2), (1, 2), (0, 4)])

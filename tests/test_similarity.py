@@ -156,13 +156,13 @@ def test_inverted_translated_pair_recovers_the_translation(similarity):
     assert ssd.metrics["epe_ratio"] > 1.0 and ssd.metrics["diverged"] is True
 
 
-def test_clip_displacement_bounds_every_node():
-    from jacreg.core.similarity import clip_displacement
+def test_clip_near_identity_bounds_every_node():
+    from jacreg.core.mesh import clip_near_identity
 
     h, w = 10, 16
     rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
     target = np.stack([cols + 9.0, rows - 0.5], axis=-1)
-    clip_displacement(target, 0.25)  # 4 px of the 16 px side
+    clip_near_identity(target, 0.25)  # 4 px of the 16 px side
     np.testing.assert_array_equal(target[..., 0], cols + 4.0)
     np.testing.assert_array_equal(target[..., 1], rows - 0.5)
 

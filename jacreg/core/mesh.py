@@ -350,11 +350,12 @@ def shift_by_identity(vectors: np.ndarray, sign: int) -> np.ndarray:
 def clip_near_identity(target: np.ndarray, fraction: float) -> np.ndarray:
     """Clip ``(H, W, 2)`` targets in place to ``fraction * max(H, W)`` px from the nodes' pixels.
 
-    The values of :func:`jacreg.core.similarity.clip_displacement`
-    (``optimize.max_displacement``), with the identity broadcast from two ranges
-    as in :func:`shift_by_identity`: that function builds an ``(H, W)`` grid of
-    each coordinate on every call, 7 % of a default 2048 px run when called
-    every iteration.
+    ``optimize.max_displacement``: a term that does not fit the pair (an SSD on
+    two contrasts) can drive nodes across the image; the bound keeps every node
+    within a fraction of the side of where it started. Being a fraction of the
+    level's side, it needs no conversion at downsampled levels. The identity is
+    broadcast from two ranges, as in :func:`shift_by_identity`: an ``(H, W)`` grid
+    of each coordinate built on every call was 7 % of a default 2048 px run.
     """
     h, w = target.shape[:2]
     bound = np.float32(fraction * max(h, w))

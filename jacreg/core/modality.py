@@ -187,7 +187,7 @@ GRADIENT_STRUCTURE_ALONE: dict[str, object] = {
 #: default 64 gives 0.099 on the mono-modal runs but 0.765 on the multi-modal ones (the
 #: two-stain pair 5.0 and 4.5: its error is made in the most blurred cycles, as with
 #: :data:`TWO_CONTRASTS`).
-GRADIENT_STRUCTURE_BLUR = TWO_CONTRASTS_BLUR
+GRADIENT_STRUCTURE_BLUR = 16
 
 #: Blur (px) of both images before :func:`edge_alignment` (noise and aliasing weigh less).
 ALIGNMENT_SIGMA = 1.0

@@ -320,23 +320,3 @@ class LazyState:
     def term(self, rows, warped, direction_only):
         """See :meth:`SimilarityState.term`."""
         return self.state.term(rows, warped, direction_only)
-
-
-# ---------------------------------------------------------------------------
-# never far from not moving
-
-
-def clip_displacement(target: np.ndarray, fraction: float) -> np.ndarray:
-    """Clip ``(H, W, 2)`` targets in place to ``fraction * max(H, W)`` px from the nodes' pixels.
-
-    ``optimize.max_displacement``: a term that does not fit the pair (an SSD on
-    two contrasts) can drive nodes across the image; the bound keeps every node
-    within a fraction of the side of where it started. Being a fraction of the
-    level's side, it needs no conversion at downsampled levels.
-    """
-    h, w = target.shape[:2]
-    bound = np.float32(fraction * max(h, w))
-    rows, cols = np.mgrid[0:h, 0:w].astype(np.float32)
-    for axis, origin in ((0, cols), (1, rows)):
-        np.clip(target[..., axis], origin - bound, origin + bound, out=target[..., axis])
-    return target

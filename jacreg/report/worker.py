@@ -67,7 +67,9 @@ def worker_count(shape: tuple[int, ...], pictures: str) -> int:
     free (:func:`core_free`; ``JACREG_PICTURE_WORKER=1`` skips this check, for A/B
     timings).
     """
-    setting = os.environ.get(ENVIRONMENT, "")
+    setting = os.environ.get(ENVIRONMENT, "").strip().lower()
+    setting = {"false": "0", "no": "0", "off": "0", "true": "1", "yes": "1", "on": "1"}.get(
+        setting, setting)
     pixels = int(shape[0]) * int(shape[1])
     if (setting == "0" or pictures == "none" or not MIN_PIXELS <= pixels <= MAX_PIXELS
             or (setting != "1" and not core_free())):
@@ -119,6 +121,14 @@ def job(folder: Path, result: Registration) -> bytes:
         raise WorkerGone(f"{type(exc).__name__}: {exc}") from None
 
 
+#: How the worker starts: this module run as ``__main__`` with the package that the main
+#: process runs first on ``sys.path`` (argument 1) and without the current directory, which
+#: ``python -m`` would put first: a ``jacreg`` folder there (an older checkout) must not be
+#: the one the worker imports.
+BOOTSTRAP = ("import runpy, sys; root = sys.argv.pop(1); "
+             "sys.path[:] = [root] + [p for p in sys.path if p not in ('', root)]; "
+             "runpy.run_module('jacreg.report.worker', run_name='__main__', alter_sys=True)")
+
 #: The worker's environment besides the main process's: single-threaded BLAS (it forks).
 SINGLE_THREADED = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
@@ -137,12 +147,13 @@ class PictureWorker:
         self._finished = False  # it replied "done": it and its fork have exited or will
         # a fresh interpreter on this module (not multiprocessing's spawn, which would run
         # the main script again in the child: ``python -m jacreg`` has no __main__ guard)
-        package_root = str(Path(__file__).resolve().parents[2])
-        paths = [package_root, *filter(None, [os.environ.get("PYTHONPATH")])]
+        self._stopped = False  # reaped: its process group id may belong to another now
+        # stderr goes nowhere: whatever the worker has to say comes back in its reply, and
+        # a worker that dies is reported in run.log (never a traceback on the user's screen)
         self._process = subprocess.Popen(
-            [sys.executable, "-m", "jacreg.report.worker"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
-            env={**os.environ, **SINGLE_THREADED, "PYTHONPATH": os.pathsep.join(paths)})
+            [sys.executable, "-c", BOOTSTRAP, str(Path(__file__).resolve().parents[2])],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+            start_new_session=True, env={**os.environ, **SINGLE_THREADED})
 
     @classmethod
     def start(cls) -> PictureWorker | None:
@@ -203,10 +214,13 @@ class PictureWorker:
         (``start_new_session``; the group's id stays reserved while it has a
         member) is killed, so nothing of it writes into the folder afterwards.
         """
+        if self._stopped:
+            return
         if not self._finished:
             with contextlib.suppress(OSError):
                 os.killpg(self._process.pid, signal.SIGKILL)
         self._process.wait()
+        self._stopped = True
         for pipe in (self._process.stdin, self._process.stdout):
             with contextlib.suppress(OSError):
                 pipe.close()
