@@ -3,13 +3,16 @@
 The estimate counts node-iterations: for every cycle of the blur schedule the
 nodes of its mesh (downsampled cycles have fewer, :mod:`jacreg.core.pyramid`) times
 the iterations it is expected to run, and multiplies by a measured cost per
-node-iteration.
+node-iteration; plus a measured cost per pixel of the pair for the work outside the
+cycles (:data:`SECONDS_PER_PIXEL`), which dominates above 512 px, where the finest
+mesh is coarser than the pixels.
 
 Calibration (one quick measurement, 2-core Xeon shared with other jobs,
 numpy 2.4, OpenCV 5.1): a default run (``jacreg.register`` with no overrides)
 on ``samples/256/phantom_rot05`` ran 17 cycles (9 at half size), 21-25
 iterations each (the patience rule ends them), 14.8 M node-iterations in
-4.2 s of wall time (everything: preprocessing, optimisation, rendering):
+4.2 s of wall time (everything: preprocessing, optimisation, rendering;
+at 256 px the per-pixel term adds 0.26 s to that, within the factor of 2 below):
 about 280 ns per node-iteration in global mode; local-non-rigid took 6.5 s,
 430 ns (local-rigid is taken the same). The peak memory of a default run is
 from ``benchmarks/results.md``: 270 bytes per node at 1024 px, above the
