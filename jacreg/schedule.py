@@ -270,10 +270,14 @@ def run_schedule(
     )
 
 
-#: Quiet cycles in a row after which the schedule skips ahead to its last cycle. Two, not
-#: one: on the 32-128 px record pairs skipping after the first quiet cycle lost 0.0027 in the
-#: real set's mean EPE ratio (0.0790 -> 0.0817), after the second 0.0005 (within the noise).
-QUIET_CYCLES = 2
+#: Quiet full-size cycles in a row after which the schedule skips ahead to its last cycle.
+#: One: at the schedule of quiet downsampled levels and blur on the level, against two, the
+#: 256 px scaling pair ran 0.895x the time (A/B in one process; 12 of 78 full-size
+#: iterations saved), EPE ratio 0.0130 -> 0.0131; record sets mono 0.0929 -> 0.0939, multi
+#: 0.3704 -> 0.3699, real 0.0808 -> 0.0802 (within the noise). At 512 px and above no
+#: default run has two quiet full-size cycles, so nothing changes there. (Before those
+#: changes one quiet cycle lost 0.0027 on the real set, 0.0790 -> 0.0817.)
+QUIET_CYCLES = 1
 
 #: Quiet cycles in a row after which the schedule skips the rest of a downsampled level. One:
 #: against two, 10 % less CPU time on the 256 px scaling pair and 8 % at 512 px (A/B), EPE ratio

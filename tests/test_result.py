@@ -89,7 +89,10 @@ def test_callback_gets_every_stage_in_order(smooth_pair):
     starts = [e for e in events if e.stage is Stage.CYCLE_START]
     ends = [e for e in events if e.stage is Stage.CYCLE_END]
     iterations = [e for e in events if e.stage is Stage.ITERATION_END]
-    assert len(starts) == len(ends) == len(result.cycles) == starts[0].cycles
+    assert len(starts) == len(ends) == len(result.cycles)
+    # the schedule's length: the cycles run and the quiet ones skipped after them
+    assert starts[0].cycles == len(result.cycles) + sum(len(c.skipped_blurs)
+                                                        for c in result.cycles)
     assert [e.blur for e in starts] == [c.blur for c in result.cycles]
     # iteration 0 is the cycle's starting state: logged in sad.csv, not an iteration's end
     assert [e.record.iteration for e in iterations] == [

@@ -35,13 +35,13 @@ def _schedule(smooth_pair, **keys):
     return outcome, events
 
 
-def test_after_two_quiet_cycles_the_schedule_goes_to_its_last(smooth_pair):
+def test_after_a_quiet_cycle_the_schedule_goes_to_its_last(smooth_pair):
     outcome, events = _schedule(smooth_pair)
-    assert QUIET_CYCLES == 2
-    assert [c.blur for c in outcome.cycles] == [12, 8, 0]
-    assert [c.skipped for c in outcome.cycles] == [[], [6, 4, 2], []]
+    assert QUIET_CYCLES == 1
+    assert [c.blur for c in outcome.cycles] == [12, 0]
+    assert [c.skipped for c in outcome.cycles] == [[8, 6, 4, 2], []]
     skipped = [e.blur for e in events if e.stage is Stage.CYCLE_SKIPPED]
-    assert skipped == [6, 4, 2]  # a progress bar still advances over every cycle
+    assert skipped == [8, 6, 4, 2]  # a progress bar still advances over every cycle
     ends = [e for e in events if e.stage in (Stage.CYCLE_END, Stage.CYCLE_SKIPPED)]
     assert len(ends) == len(SCHEDULE) and all(e.cycles == len(SCHEDULE) for e in ends)
     assert outcome.cycles[-1].positions.shape == (32, 32, 2)
@@ -85,8 +85,8 @@ def test_metrics_list_the_skipped_blurs(smooth_pair):
     finally:
         jacobian.run_schedule = original
     cycles = result.metrics["cycles"]
-    assert [c["blur"] for c in cycles] == [12, 8, 0]
-    assert [c["skipped_blurs"] for c in cycles] == [[], [6, 4, 2], []]
+    assert [c["blur"] for c in cycles] == [12, 0]
+    assert [c["skipped_blurs"] for c in cycles] == [[8, 6, 4, 2], []]
 
 
 @pytest.mark.parametrize("counts", [[64, 60, 56, 36, 32, 17, 16, 15, 4, 0], [5, 40, 0, 33, 16]])
@@ -161,8 +161,8 @@ def smooth_pair_64(smooth_pair):
 
 
 @pytest.mark.parametrize("levels, ran, skipped", [
-    (True, [64, 8, 4, 0], [[48, 40, 32], [], [], []]),  # /2 skipped to full size
-    (False, LEVELS, [[]] * len(LEVELS)),  # only full-size cycles count (two here, then the last)
+    (True, [64, 8, 0], [[48, 40, 32], [4], []]),  # /2 skipped to full size, then to the last
+    (False, [64, 48, 40, 32, 8, 0], [[]] * 4 + [[4], []]),  # only full-size cycles count
 ])
 def test_a_quiet_downsampled_level_skips_to_the_next_level(smooth_pair_64, levels, ran, skipped):
     config = resolve({}, {"multiscale.schedule": LEVELS, "prealign": "none",
