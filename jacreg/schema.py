@@ -103,6 +103,13 @@ class MultiscaleConfig(_Section):
         "min(shorter side / 256, f), as the blur and the sigmas grow (off: the same step in "
         "image px at every level).",
     )
+    first_downsample_sigma: float = Field(
+        1.5,
+        gt=0,
+        le=1e3,
+        description="downsample_sigma for the first halving, from full size to f = 2: a "
+        "cycle runs at half size while its blur spans at least this many half-size pixels.",
+    )
 
 
 class RegularizationConfig(_Section):

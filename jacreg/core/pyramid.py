@@ -48,7 +48,8 @@ def level_sigma(blur: int, shape: tuple[int, int]) -> float:
 def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettings) -> int:
     """Downsampling factor (a power of two, 1 = full size) of a cycle at blur count ``blur``.
 
-    The largest ``f`` with ``level_sigma / f >= downsample_sigma`` and a coarse
+    The largest ``f`` with ``level_sigma / f >= downsample_sigma`` (for ``f = 2``:
+    ``first_downsample_sigma``) and a coarse
     mesh of at least :data:`MIN_LEVEL_SIZE` nodes per side (:func:`level_sigma`:
     the blur's width, scaled with images larger than :data:`SCALE_SIDE`), and at
     least the ``f`` that leaves at most ``finest_side`` nodes along the shorter
@@ -61,7 +62,10 @@ def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettin
         return 1
     sigma = level_sigma(blur, shape)
     factor = 1
-    while (sigma / (2 * factor) >= multiscale.downsample_sigma
+    # the first halving has its own, lower threshold: a full-size iteration costs 4 of a
+    # half-size one, and only at and below 256 px do the blurred cycles stay at full size
+    while (sigma / (2 * factor) >= (multiscale.first_downsample_sigma if factor == 1
+                                    else multiscale.downsample_sigma)
            and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
         factor *= 2
     # a large image's field is smoothed over several pixels (the sigmas grow with the side,
