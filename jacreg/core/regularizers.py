@@ -181,17 +181,22 @@ class NeighbourAverage(NeighbourTerm):
         distance = _band_distance_weights(padded["pos"], top, bottom) if distance_on else None
         numerator = np.zeros(pos.shape, np.complex64)
         denominator = np.zeros(pos.shape, np.float32)
+        # one weight and one product buffer for the 8 neighbours: the same ufuncs as
+        # fresh arrays (bitwise the same sums), without 16 band-size allocations
+        weight = np.empty(pos.shape, np.float32)
+        product = np.empty(pos.shape, np.complex64)
         for dy, dx in OFFSETS:
-            if distance is not None:
-                weight = (distance[dy, dx] + _view(padded["info"], dy, dx) if "info" in padded
-                          else distance[dy, dx].copy())
+            if distance is not None and "info" in padded:
+                np.add(distance[dy, dx], _view(padded["info"], dy, dx), out=weight)
+            elif distance is not None:
+                np.copyto(weight, distance[dy, dx])
             elif "info" in padded:
-                weight = _view(padded["info"], dy, dx).copy()
+                np.copyto(weight, _view(padded["info"], dy, dx))
             else:  # both weights switched off: only boundary nodes (local modes) remain
-                weight = np.zeros(pos.shape, np.float32)
+                weight.fill(0)
             _clear_border(weight, dy, dx, top, bottom)
             _class_mask(weight, padded, dy, dx)
-            numerator += weight * _view(carried, dy, dx)
+            numerator += np.multiply(weight, _view(carried, dy, dx), out=product)
             denominator += weight
         if boundary is not None:
             denominator += boundary
