@@ -75,7 +75,7 @@ class MultiscaleConfig(_Section):
     skip_quiet: int = Field(
         12, ge=0, le=1_000_000,
         description="A full-size cycle that stops by stop.net_tol within this many iterations "
-        "is quiet; after two quiet cycles in a row the schedule skips to its last cycle (the "
+        "is quiet; after one quiet cycle the schedule skips to its last cycle (the "
         "skipped blurs listed in metrics.json's cycles as skipped_blurs; 0 = off).",
     )
     skip_quiet_levels: bool = Field(
@@ -102,6 +102,13 @@ class MultiscaleConfig(_Section):
         description="On a downsampled cycle of an image over 256 px, grow optimize.step by "
         "min(shorter side / 256, f), as the blur and the sigmas grow (off: the same step in "
         "image px at every level).",
+    )
+    first_downsample_sigma: float = Field(
+        1.5,
+        gt=0,
+        le=1e3,
+        description="downsample_sigma for the first halving, from full size to f = 2: a "
+        "cycle runs at half size while its blur spans at least this many half-size pixels.",
     )
 
 
