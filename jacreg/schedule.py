@@ -359,15 +359,18 @@ class CyclePairs:
 
     def picture(self, pre: tuple[np.ndarray, np.ndarray] | None,
                 blur: int) -> tuple[np.ndarray, np.ndarray]:
-        """The full-size pair for the first state's pictures (``jacobian.png``).
+        """The full-size pair of the first state (``det_initial``, ``decomposition_first``).
 
         ``pre`` when the cycle had it; otherwise one Gaussian of the blur's width
-        ``sqrt(B / 2)`` per image, not ``B`` passes: only a picture reads it.
+        ``sqrt(B / 2)`` per image instead of ``B`` passes (the result's first state
+        and ``jacobian.png``'s first panel read it, no cycle does). Its border is
+        reflected: ``B`` passes of the 3x3 kernel with the border replicated are a
+        symmetric reflection of the image, which one wide kernel reproduces only so.
         """
         if pre is not None:
             return pre
         sigma = float(np.sqrt(blur / 2.0))
-        return tuple(cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+        return tuple(cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REFLECT)
                      if blurred and blur > 0 else image
                      for image, blurred in zip(self.diffused, self.blurred, strict=True))
 

@@ -92,10 +92,10 @@ class MultiscaleConfig(_Section):
     )
     finest_side: int = Field(
         512, ge=0, le=1_000_000,
-        description="The finest mesh has at most this many nodes along the image's shorter "
-        "side (the image halved by powers of two for it, never under 32 nodes; the result "
-        "is resampled to full size; 0 = a node per pixel at the end); off in the thesis "
-        "preset.",
+        description="Images of at least twice this side along their shorter side end on a "
+        "mesh halved by powers of two while it keeps at least this many nodes across "
+        "(so between this and twice this; never under 32 nodes; the result is resampled "
+        "to full size; 0 = a node per pixel at the end); off in the thesis preset.",
     )
     scale_step: bool = Field(
         True,

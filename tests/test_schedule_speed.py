@@ -83,12 +83,14 @@ def test_a_schedule_blurs_its_downsampled_cycles_on_the_level():
 
 @pytest.mark.parametrize("shape, finest, blur, factor", [
     ((2048, 2048), 512, 0, 4), ((1024, 1024), 512, 0, 2), ((512, 512), 512, 0, 1),
-    ((600, 3000), 512, 0, 2),  # the shorter side counts
+    ((600, 3000), 512, 0, 1), ((1200, 3000), 512, 0, 2),  # the shorter side counts
+    ((1080, 1920), 512, 0, 2), ((520, 520), 512, 0, 1),  # never under finest_side nodes
+    ((3840, 2160), 512, 0, 4),
     ((2048, 2048), 0, 0, 1),  # off: a node per pixel at the end
     ((2048, 2048), 512, 64, 16),  # coarser levels stay as the blur chooses them
     ((100, 100), 1, 0, 2),  # never under 32 nodes a side
 ])
-def test_the_finest_mesh_has_at_most_finest_side_nodes(shape, finest, blur, factor):
+def test_the_finest_mesh_keeps_finest_side_to_twice_as_many_nodes(shape, finest, blur, factor):
     assert level_factor(blur, shape, MultiscaleSettings(finest_side=finest)) == factor
 
 
@@ -136,3 +138,17 @@ def test_the_mesh_interpolation_is_the_triangles_one(coarse, fine):
     got = interpolate_on_mesh(values, fine)
     assert got.shape == (*fine, 2) and got.dtype == np.float32
     np.testing.assert_allclose(got, _interpolate_reference(values, fine), rtol=0, atol=1e-4)
+
+
+def test_the_first_states_pair_is_the_blur_passes_up_to_the_border():
+    # one wide Gaussian stands in for B passes of the 3x3 kernel: with the border reflected
+    # it matches them over the whole image, the border band included (replicated: 49 %)
+    from jacreg.schedule import CyclePairs
+
+    rng = np.random.default_rng(3)
+    image = cv2.GaussianBlur(rng.random((96, 80)), (0, 0), 1.0)
+    pairs = CyclePairs((image, image), "both", on_level=True)
+    for blur in (16, 64):
+        quick = pairs.picture(None, blur)[0]
+        exact = gaussian_blur(image, blur)
+        assert np.abs(quick - exact).max() < 0.01 * np.ptp(exact)

@@ -52,9 +52,10 @@ def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettin
     ``first_downsample_sigma``) and a coarse
     mesh of at least :data:`MIN_LEVEL_SIZE` nodes per side (:func:`level_sigma`:
     the blur's width, scaled with images larger than :data:`SCALE_SIDE`), and at
-    least the ``f`` that leaves at most ``finest_side`` nodes along the shorter
-    side (``multiscale.finest_side``; 0: none; never under :data:`MIN_LEVEL_SIZE`)
-    at every blur: on the scaling
+    least the largest ``f`` that leaves ``finest_side`` nodes or more along the
+    shorter side (``multiscale.finest_side``; 0: none; never under
+    :data:`MIN_LEVEL_SIZE`) at every blur, so the finest mesh has between
+    ``finest_side`` and twice as many nodes across: on the scaling
     pairs, a finest mesh of 512 nodes gave EPE ratio 0.0053 at 1024 px (a node
     per pixel: 0.0054) and 0.0054 at 2048 px (0.0105), with 256 nodes 0.0137.
     """
@@ -70,7 +71,10 @@ def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettin
         factor *= 2
     # a large image's field is smoothed over several pixels (the sigmas grow with the side,
     # side_settings): a mesh finer than finest_side nodes across adds no accuracy
-    while (multiscale.finest_side and min(shape) // factor > multiscale.finest_side
+    # halved only while the finest mesh keeps finest_side nodes: between finest_side and
+    # twice that, so that an image just above a power of two (1080 px) is not left with a
+    # mesh of half the nodes (270 instead of 540: EPE ratio 0.0122 against 0.0052)
+    while (multiscale.finest_side and min(shape) // (2 * factor) >= multiscale.finest_side
            and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
         factor *= 2
     return factor
