@@ -381,8 +381,9 @@ def evaluate_rows(
     loops over a trailing axis of length 2.
     """
     values = sample(fields.values, positions, config.outside)  # (h, W, 4): G_x, G_y, R, s
-    # (h, W, 2) complex: grad G_x, grad G_y
-    derivs = sample(fields.derivatives, positions, config.outside).view(np.complex64)
+    # optimize.cost_gradient: difference takes the slope from the sampled cost alone (the
+    # SSD term included): the derivative fields and the analytic gradient are not needed
+    difference = config.cost_gradient == "difference" and nodes.similarity is None
     gradient = values.view(np.complex64)[..., 0]  # G = G_x + i G_y
     m_x, m_y = nodes.m_x[rows], nodes.m_y[rows]
     objective = objective_of(config)
@@ -396,8 +397,12 @@ def evaluate_rows(
     known = {"m_square": nodes.m_square[rows]} if objective.takes_m_square else {}
     cost, factor_a, factor_b = objective.cost_factors(gradient, m_x, m_y, det, direction_only,
                                                       **known)
-    grad = derivs[..., 0] * factor_a
-    grad += derivs[..., 1] * factor_b
+    grad = None
+    if not difference:
+        # (h, W, 2) complex: grad G_x, grad G_y
+        derivs = sample(fields.derivatives, positions, config.outside).view(np.complex64)
+        grad = derivs[..., 0] * factor_a
+        grad += derivs[..., 1] * factor_b
     free = None
     scale = values[..., 3]
     if nodes.similarity is not None:  # + w s_k(p), gradient w ds/dW s G (core.similarity)
@@ -413,15 +418,16 @@ def evaluate_rows(
         residual = np.subtract(values[..., 2], nodes.value[rows])
         if not direction_only:
             cost += weight * residual * residual
-        residual *= 2 * weight
-        residual *= scale
-        grad += gradient * residual
+        if grad is not None:
+            residual *= 2 * weight
+            residual *= scale
+            grad += gradient * residual
     if config.plateau_threshold > 0:
         raw_norm = np.abs(gradient)
         raw_norm *= scale
         free = ((raw_norm < config.plateau_threshold)
                 | (nodes.grad_norm[rows] < config.plateau_threshold))
-    if config.cost_gradient == "difference" and nodes.similarity is None:
+    if difference:
         grad = _difference_gradient(fields, nodes, rows, positions, config)
     # unit direction -grad / |grad|, zero where |grad| is ~0
     norm = np.abs(grad)

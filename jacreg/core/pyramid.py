@@ -70,10 +70,10 @@ def level_factor(blur: int, shape: tuple[int, int], multiscale: MultiscaleSettin
            and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
         factor *= 2
     # a large image's field is smoothed over several pixels (the sigmas grow with the side,
-    # side_settings): a mesh finer than finest_side nodes across adds no accuracy
-    # halved only while the finest mesh keeps finest_side nodes: between finest_side and
-    # twice that, so that an image just above a power of two (1080 px) is not left with a
-    # mesh of half the nodes (270 instead of 540: EPE ratio 0.0122 against 0.0052)
+    # side_settings): a mesh finer than finest_side nodes across adds no accuracy. Halved
+    # only while it keeps finest_side nodes (so between finest_side and twice that): an
+    # image just above a power of two (1080 px) is not left with half the nodes (270
+    # instead of 540: EPE ratio 0.0122 against 0.0052)
     while (multiscale.finest_side and min(shape) // (2 * factor) >= multiscale.finest_side
            and min(shape) // (2 * factor) >= MIN_LEVEL_SIZE):
         factor *= 2
@@ -183,8 +183,6 @@ def downsample(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     if image.shape[:2] == tuple(shape):
         return image
     return cv2.resize(image, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
-
-
 
 
 #: Variance (px^2 per axis) of one pass of the 3x3 Gaussian, OpenCV's [1, 2, 1] / 4.

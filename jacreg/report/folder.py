@@ -116,10 +116,10 @@ def write_pictures(folder: Path, result: Registration, log: logging.Logger | Non
     ``MemoryError``, any error of matplotlib or OpenCV) is logged, reported as
     a warning and skipped, its partial file removed; the run stays complete.
 
-    With ``workers`` (:class:`~.worker.PictureWorker` s already sent the job) the
-    optional pictures are theirs, each its part: this writes the data PNGs and
-    waits for their lists of failures. A worker that is gone is stopped and
-    logged, and its part drawn here instead.
+    With ``workers`` (a :class:`~.worker.PictureWorker` already sent the job, or
+    none) the optional pictures are the worker's: this writes the data PNGs and
+    waits for its list of failures. A worker that is gone is stopped and logged,
+    and the pictures are drawn here instead.
     """
     choice = result.config.output.pictures
     write_png(folder / "warped.png", result.warped)
@@ -127,21 +127,18 @@ def write_pictures(folder: Path, result: Registration, log: logging.Logger | Non
         return []
     write_png(folder / "reference.png", result.reference_pre)
     write_png(folder / "matching.png", result.matching_pre)
-    parts = max((worker.parts for worker in workers), default=1)
-    failures, drawn = [], set()
-    for worker in workers:
+    failures, drawn = [], False
+    for worker in workers:  # none or one: a worker draws all the optional pictures
         try:
             failures += worker.failures()
-            drawn.add(worker.part)
+            drawn = True
         except WorkerGone as exc:
-            worker.stop()  # nothing of it writes into the folder while its part is redrawn
+            worker.stop()  # nothing of it writes into the folder while they are redrawn
             _worker_gone(log, exc)
-    missing = [part for part in range(parts) if part not in drawn]
-    if missing:
+    if not drawn:
         from .pictures import draw_pictures
 
-        for part in missing:
-            failures += draw_pictures(folder, result, part, parts)
+        failures += draw_pictures(folder, result)
     skipped: list[str] = []
     for names, reason in failures:
         _skip(log, names, reason)

@@ -140,9 +140,6 @@ class PictureWorker:
     :meth:`stop` always (it kills a worker still running, e.g. on an error).
     """
 
-    #: The part of the pictures this worker draws, of how many (:func:`in_part`): all of them.
-    part, parts = 0, 1
-
     def __init__(self) -> None:
         self._finished = False  # it replied "done": it and its fork have exited or will
         # a fresh interpreter on this module (not multiprocessing's spawn, which would run
