@@ -308,6 +308,28 @@ def dump_yaml(config: RunConfig) -> str:
     return yaml.safe_dump(to_dict(config), sort_keys=False)
 
 
+def _flattened(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested config data as ``{dotted key: value}``."""
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            flat.update(_flattened(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def config_changes(given: RunConfig, used: RunConfig) -> list[str]:
+    """The keys whose values differ between two configs, as ``key: old -> new`` lines.
+
+    What ``optimize.similarity: auto`` (or anything else that settles a config for
+    a pair) changed, in the order of the schema.
+    """
+    before, after = _flattened(to_dict(given)), _flattened(to_dict(used))
+    return [f"{key}: {before.get(key)} -> {value}" for key, value in after.items()
+            if before.get(key) != value]
+
+
 def blur_schedule(config: RunConfig) -> list[int]:
     """Blur counts of the successive cycles (METHOD section 6).
 

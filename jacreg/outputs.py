@@ -43,7 +43,7 @@ from .errors import OutputExistsError, OutputFolderError, OutputInUseError, RunE
 STAMP = ".jacreg"
 #: Every name ``jacreg run`` writes into a run folder (run.py's writers, plots.write_snapshots).
 RUN_NAMES = frozenset({
-    STAMP, "config.yaml", "sad.csv", "nodes.npz", "metrics.json", "run.log",
+    STAMP, "config.yaml", "config_used.yaml", "sad.csv", "nodes.npz", "metrics.json", "run.log",
     "warped.png", "reference.png", "matching.png", "difference.png", "difference_before.png",
     "checkerboard.png", "grid.png", "sad.png", "jacobian.png", "map_jacobian.png",
     "regions.png", "csp.png", "field.png", "snapshots.png", "snapshots.gif",

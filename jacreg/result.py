@@ -103,6 +103,10 @@ class Registration:
     prealign_kept : str, optional
         The pre-alignment model the guard kept (:func:`jacreg.core.prealign.guarded_estimate`):
         ``"none"`` when nothing was kept or nothing was asked for.
+    config_used : RunConfig, optional
+        The config as it ran, where it differs from ``config``: ``optimize.similarity:
+        auto`` replaced by what it chose for the pair (the similarity term and, on a
+        pair of two contrasts, the keys and blur count it sets). None: ``config`` ran as given.
     """
 
     config: RunConfig
@@ -131,6 +135,7 @@ class Registration:
     similarity_used: str | None = None
     intensity_mismatch: float | None = None
     prealign_kept: str | None = None
+    config_used: RunConfig | None = None
 
     @property
     def warped(self) -> np.ndarray:

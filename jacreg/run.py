@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ._version import __version__
-from .config import RunConfig, load_config
+from .config import RunConfig, config_changes, load_config
 from .errors import ConfigError, JacregWarning
 from .io import read_field, read_mask, read_pair
 from .methods import register
@@ -119,6 +119,7 @@ def run_experiment(
             started = time.perf_counter()
             result = register(reference, matching, config, ground_truth=truth, progress=progress,
                               **masks)
+            _log_choices(log, result)
             for index, cycle in enumerate(result.cycles):
                 size = (f" on a mesh downsampled by {cycle.downsample}"
                         if cycle.downsample > 1 else "")
@@ -135,6 +136,22 @@ def run_experiment(
             log.removeHandler(handler)
             handler.close()
     return folder, result
+
+
+def _log_choices(log: logging.Logger, result: Registration) -> None:
+    """What the config's ``auto`` settings chose for this pair (``config_used.yaml`` has it all)."""
+    given = result.config
+    used = result.config_used or given
+    if given.optimize.similarity == "auto" and result.similarity_used is not None:
+        # the similarity's own keys and blur count (the kept pre-alignment has its line)
+        changes = [line for line in config_changes(given, used)
+                   if not line.startswith("prealign:")]
+        mismatch = result.intensity_mismatch
+        contrast = "one contrast" if result.similarity_used == "ssd" else "two contrasts"
+        figure = f" (intensity mismatch {mismatch:.3f})" if mismatch is not None else ""
+        log.info("similarity auto: %s%s; ran with %s", contrast, figure, "; ".join(changes))
+    if given.prealign == "auto" and result.prealign_kept is not None:
+        log.info("prealign auto: kept %s", result.prealign_kept)
 
 
 def _write_report(staging: Path, name: str, log: logging.Logger) -> None:

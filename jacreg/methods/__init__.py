@@ -150,6 +150,18 @@ def _prealign_models(reference: np.ndarray, matching: np.ndarray, kind: str,
     return "auto" if mismatch < MISMATCH_LIMIT else "rigid"
 
 
+def _settle(result: Registration, config: RunConfig, kept: str) -> None:
+    """Give the elastic stage's ``result`` the run's own ``config`` and the model ``kept``.
+
+    The elastic stage ran with ``prealign: none`` on the pre-aligned pair; what ran
+    in all (``config_used``) is the elastic stage's config with the kept model.
+    """
+    used = result.config_used or result.config
+    result.config_used = used.model_copy(update={"prealign": kept})
+    result.config = config
+    result.prealign_kept = kept
+
+
 def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, *,
                 ground_truth: np.ndarray | None, progress: bool,
                 callback: Callback | None, reference_mask: np.ndarray | None = None,
@@ -184,8 +196,7 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
         result = register(reference, matching, config.model_copy(update={"prealign": "none"}),
                           ground_truth=ground_truth, progress=progress, callback=callback,
                           reference_mask=reference_mask, matching_mask=matching_mask)
-        result.config = config
-        result.prealign_kept = "none"
+        _settle(result, config, "none")
         result.metrics.update(prealign_kept="none", wall_time_s=time.perf_counter() - started)
         return result
     matrix = guarded.matrix
@@ -202,11 +213,10 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
                                                         matrix), elastic,
                           progress=progress, callback=callback, reference_mask=reference_mask,
                           matching_mask=carried_mask)
-    result.config = config
+    _settle(result, config, guarded.kept)
     result.matching = matching
     result.matching_mask = matching_mask
     result.prealign_matrix = matrix
-    result.prealign_kept = guarded.kept
     result.rendering.field = prealign.compose(matrix, result.rendering.field).astype(np.float32)
     # the elastic stage saw the filled image (masks), or a baseline's warped would be
     # resampled twice (the pre-aligned image, then the elastic field): warp the original

@@ -87,6 +87,7 @@ def register_jacobian(
         matching_mask=matching_mask,
         similarity_used=similarity_used(chosen.optimize),
         intensity_mismatch=None if check is None else check.mismatch,
+        config_used=chosen,
     )
     result.metrics = compute_metrics(
         result,

@@ -186,8 +186,8 @@ def write_result(folder: Path, result: Registration, log: logging.Logger,
     """Write every output file of a run into ``folder`` (which exists).
 
     Order matters. ``metrics.json`` is how a sweep recognises a finished run,
-    so it is written after the numbers (``config.yaml``, ``sad.csv``,
-    ``nodes.npz``) and before the pictures: a picture stage that fails or runs
+    so it is written after the numbers (``config.yaml``, ``config_used.yaml``,
+    ``sad.csv``, ``nodes.npz``) and before the pictures: a picture stage that fails or runs
     out of memory cannot cost the registration. The first ``metrics.json`` has
     ``pictures_skipped: null`` (the pictures are not drawn yet); after the
     pictures it is replaced atomically by the final one with the list of the
@@ -203,6 +203,8 @@ def write_result(folder: Path, result: Registration, log: logging.Logger,
     """
     workers = _submitted(workers, folder, result, log)
     (folder / "config.yaml").write_text(dump_yaml(result.config), encoding="utf-8")
+    (folder / "config_used.yaml").write_text(dump_yaml(result.config_used or result.config),
+                                             encoding="utf-8")
     write_history(folder / "sad.csv", result.history)
     write_nodes(folder / "nodes.npz", result)
     write_json(folder / "metrics.json", {**result.metrics, "pictures_skipped": None})
