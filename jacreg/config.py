@@ -308,12 +308,12 @@ def dump_yaml(config: RunConfig) -> str:
     return yaml.safe_dump(to_dict(config), sort_keys=False)
 
 
-def _flattened(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def flattened(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     """Nested config data as ``{dotted key: value}``."""
     flat: dict[str, Any] = {}
     for key, value in data.items():
         if isinstance(value, dict):
-            flat.update(_flattened(value, f"{prefix}{key}."))
+            flat.update(flattened(value, f"{prefix}{key}."))
         else:
             flat[f"{prefix}{key}"] = value
     return flat
@@ -325,7 +325,7 @@ def config_changes(given: RunConfig, used: RunConfig) -> list[str]:
     What ``optimize.similarity: auto`` (or anything else that settles a config for
     a pair) changed, in the order of the schema.
     """
-    before, after = _flattened(to_dict(given)), _flattened(to_dict(used))
+    before, after = flattened(to_dict(given)), flattened(to_dict(used))
     return [f"{key}: {before.get(key)} -> {value}" for key, value in after.items()
             if before.get(key) != value]
 

@@ -71,3 +71,16 @@ def test_one_contrast_run_records_ssd_and_the_kept_prealign(tmp_path, monkeypatc
     assert used["preprocess"]["blur"]["count"] == 64  # auto changes no other key here
     metrics = yaml.safe_load((tmp_path / "out" / "metrics.json").read_text(encoding="utf-8"))
     assert used["prealign"] == metrics["prealign_kept"]
+
+
+def test_report_section_lists_what_auto_changed(tmp_path):
+    from jacreg.config import dump_yaml, to_dict
+    from jacreg.report.run_page import _auto_choices
+
+    given = resolve({})
+    used_path = tmp_path / "config_used.yaml"
+    used_path.write_text(dump_yaml(resolve({"optimize": {"similarity": "ssd"}})), encoding="utf-8")
+    assert "optimize.similarity: auto -&gt; ssd" in _auto_choices(to_dict(given), used_path)
+    used_path.write_text(dump_yaml(given), encoding="utf-8")
+    assert "nothing: the config ran as given" in _auto_choices(to_dict(given), used_path)
+    assert "missing" in _auto_choices(to_dict(given), tmp_path / "absent.yaml")

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 import yaml
 
+from ..config import flattened
 from ..outputs import write_text_atomic
 from .page import (
     _WIDE,
@@ -270,11 +271,27 @@ def run_report_html(folder: Path, name: str | None = None) -> str:
         ("Nullset", _figures(folder, ["jacobian.png", "regions.png", "csp.png",
                                       "snapshots.png"])),
         ("Resolved config", _pre(config_text, "config.yaml is missing.")),
+        ("What auto chose", _auto_choices(config, folder / "config_used.yaml")),
         ("Versions and timings", _versions(metrics, log)),
         ("run.log", _pre(log, "run.log is missing.")),
     ]
     title = f"jacreg run {name or folder.resolve().name}"
     return page_html(title, _summary_line(metrics), sections)
+
+
+def _auto_choices(config: dict[str, Any], used_path: Path) -> str:
+    """The keys ``config_used.yaml`` has other than ``config.yaml`` (what ``auto`` settled)."""
+    try:
+        used = yaml.safe_load(_read_text(used_path) or "")
+    except yaml.YAMLError:
+        used = None
+    if not isinstance(used, dict) or not config:
+        return _pre(None, "config_used.yaml is missing or unreadable (a run of an older jacreg).")
+    before, after = flattened(config), flattened(used)
+    changes = [f"{key}: {before.get(key)} -> {value}" for key, value in after.items()
+               if before.get(key) != value]
+    return _pre("\n".join(changes) if changes else "nothing: the config ran as given "
+                "(config_used.yaml equals config.yaml)", "")
 
 
 def _inputs_paragraph(config: dict[str, Any]) -> str:
