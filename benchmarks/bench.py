@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import noisy_pairs  # beside this script (its folder is on sys.path when it runs)
 import numpy as np
 
 import jacreg
@@ -292,6 +293,68 @@ def run_quality(entries: list[dict[str, Any]], cap: int | None, jobs: int) -> li
     order = {name: i for i, name in enumerate(VARIANTS)}
     rows.sort(key=lambda r: (order[r["variant"]], r["size"], r["pair"]))
     return rows
+
+
+def noisy_entries(entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The mono-modal pairs of the noisy table: those of record and the real images."""
+    return [e for e in entries if e["modality"] == "mono"
+            and (e["pair"] in RECORD_PAIRS or e["source"] == "real")]
+
+
+def run_noisy(entries: list[dict[str, Any]], jobs: int) -> list[dict[str, Any]]:
+    """The noisy pairs (:mod:`noisy_pairs`) through their variants, in a pool of ``jobs``."""
+    work = noisy_pairs.tasks(VARIANTS, noisy_entries(entries))
+    work.sort(key=lambda t: -t[2]["size"])  # the long runs first
+    pairs = {(e["size"], e["pair"]): load_sample(e) for e in noisy_entries(entries)}
+    rows = []
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=context,
+                             initializer=_single_thread) as pool:
+        futures = [pool.submit(noisy_pairs.noisy_run, *task,
+                               pairs[(task[2]["size"], task[2]["pair"])]) for task in work]
+        for done, future in enumerate(as_completed(futures), start=1):
+            rows.append(future.result())
+            if done % 50 == 0 or done == len(work):
+                log(f"noisy pairs: {done}/{len(work)}")
+    return rows
+
+
+def noisy_section(data: dict[str, Any]) -> list[str]:
+    """The noisy-pairs table of ``results.md`` (empty when the run made none)."""
+    summary = data.get("noisy_summary")
+    if not summary:
+        return []
+    sizes = data["settings"].quality_sizes
+    levels = " and ".join(str(v) for v in noisy_pairs.NOISE_LEVELS)
+    lines = ["## 1b. Noisy pairs", "",
+             f"The mono-modal pairs of the quality table ({len(noisy_entries(data['entries']))}"
+             f": those of record and the real images) with independent Gaussian noise of "
+             f"standard deviation {levels} (intensities on [0, 1]) on each image, seeded by "
+             "the pair's name; and each reference of "
+             f"{', '.join(noisy_pairs.STILL_PAIRS)} against itself, each side with its own "
+             "noise, where the truth is no motion ('still pairs': the mean length of the "
+             "field over the interior, px, is how far the method moved an image it should "
+             "not move). The bundled samples have no noise; users' images do.", ""]
+    header = ["variant", "noise", "runs", "mean EPE ratio", *[f"ratio {z} px" for z in sizes],
+              "real images", "worst", "still pairs: mean px", "max px"]
+    rows = [[item["variant"], item["level"], f"{item['runs']}"
+             + (f" ({item['errors']} errors)" if item["errors"] else ""),
+             _fmt(item["epe_ratio"]), *[_fmt(item[f"ratio_{z}"]) for z in sizes],
+             _fmt(item["real"]), _fmt(item["worst"]), _fmt(item["still_px"]),
+             _fmt(item["still_max"])] for item in summary]
+    lines += table(header, rows)
+    for level in noisy_pairs.NOISE_LEVELS:
+        mine = [i for i in summary if i["level"] == level and i["epe_ratio"] is not None]
+        if mine:
+            best = min(mine, key=lambda i: i["epe_ratio"])
+            lines += ["", f"Noise {level}: lowest mean EPE ratio **{best['variant']}** "
+                      f"({best['epe_ratio']:.3f})."]
+    errors = [r for r in data.get("noisy_rows", []) if r["error"]]
+    if errors:
+        lines += ["", "Failed runs:", ""] + [
+            f"- {r['variant']} {r['size']}/{r['pair']} noise {r['level']}: {r['error']}"
+            for r in errors]
+    return [*lines, ""]
 
 
 def _values(rows: list[dict], key: str) -> np.ndarray:
@@ -1211,7 +1274,8 @@ def report(data: dict[str, Any]) -> str:
             "## Machine", ""]
     head += table(["", ""], [list(item) for item in data["machine"]]
                   + [["load average at end", data["load_end"]]])
-    return "\n".join([*head, "", *quality_section(data), *speed_section(data)])
+    return "\n".join([*head, "", *quality_section(data), *noisy_section(data),
+                      *speed_section(data)])
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -1275,6 +1339,8 @@ def main(argv: list[str] | None = None) -> None:
         data[key] = summarise([r for r in data["rows"] if (r["size"], r["pair"]) in chosen],
                               settings.quality_sizes)
     write_csv(csv_path, data["rows"])
+    data["noisy_rows"] = run_noisy(data["entries"], args.jobs)
+    data["noisy_summary"] = noisy_pairs.summary(data["noisy_rows"], settings.quality_sizes)
     data["speed"], data["sources"] = run_speed(settings)
     data["compare_size"] = settings.compare_size
     data["compare"] = compare_with_demons(settings.compare_size)
