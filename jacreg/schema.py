@@ -191,7 +191,7 @@ class OptimizeConfig(_Section):
         "NCC^2 (ANTs CC) or mutual information (Mattes); ncc and mi work across modalities. "
         "auto: ssd when the pair has one contrast (intensity distributions alike), else "
         "mi at weight 0.1 (not ssd) with ngf-relative, damping 0.2 and percentile steps "
-        "(P50, h 0.4), and a blur count of 16 unless preprocess.blur.count is set "
+        "(P50, h 0.4), and a blur count of 5 unless preprocess.blur.count is set "
         "(metrics: similarity_used).",
     )
     ncc_radius: int = Field(2, ge=1, le=50, description="Window radius (px) of similarity: ncc.")

@@ -206,3 +206,20 @@ def test_a_good_registration_is_not_flagged(pair):
     assert result.metrics["epe_ratio"] < 1.0
     assert result.metrics["edge_alignment_after"] > 0.95
     assert result.metrics["diverged"] is False
+
+
+@pytest.mark.slow
+def test_the_short_blur_schedule_of_two_contrasts_keeps_the_small_motions_of_an_elastic_pair():
+    """T2-like + bias field, 128 px: auto's blur count finds what blur 16 loses.
+
+    ``preprocess.blur.count: 16`` (auto's count before) ends at an EPE ratio of 0.526 on
+    this pair (one run costs as much as this test); auto's 5 at 0.424.
+    """
+    from jacreg.core.modality import TWO_CONTRASTS_BLUR
+
+    reference, matching, field = _sample(128, "elastic_t2bias")
+    auto = jacreg.register(reference, matching, ground_truth=field)
+    assert auto.metrics["similarity_used"] == "mi"
+    assert auto.metrics["cycles"][0]["blur"] == TWO_CONTRASTS_BLUR < 16
+    assert auto.metrics["epe_ratio"] < 0.45
+    assert not auto.metrics["diverged"]

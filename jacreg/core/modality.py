@@ -158,8 +158,16 @@ TWO_CONTRASTS: dict[str, object] = {
 #: two-stain pair's error was made at blur 64 and never recovered). With the setting above,
 #: 23 bundled multi-modal pairs: mean EPE ratio 0.423 (64) -> 0.379 (16), none newly above
 #: 0.5; 36 large-motion ones (``samples/prealign`` remapped: 25-45 degree rotations and
-#: scales, inverted / non-monotone / T2-like): 0.269 -> 0.213, worst 1.78 -> 1.07.
-TWO_CONTRASTS_BLUR = 16
+#: scales, inverted / non-monotone / T2-like): 0.269 -> 0.213, worst 1.78 -> 1.07. Then 16
+#: -> 5 (with the weight 0.1 above; the schedule runs blur 5, 1, 0, about half the
+#: iterations): 23 pairs 0.370 -> 0.367, above 0.5 9 -> 8 (``128/elastic_t2bias`` 0.53 ->
+#: 0.42), none new; 36 large-motion pairs 0.201 -> 0.192; 8 at 256 px 0.258 -> 0.252. The
+#: ``elastic`` remaps at 128-256 px gain most (0.01-0.12; T2-like 0.53 / 0.51 -> 0.42 /
+#: 0.39): their small motions are lost in the cycles at blur 16-8. The two-stain pair wants
+#: more blur (64 / 128 / 256 px 0.73 / 0.57 / 0.71 -> 0.75 / 0.71 / 0.84). Blur 4 / 6 give
+#: 0.368 / 0.367 on the 23, 7 gives 0.381 (stains 1.02 at 64 px); ``diverged`` fires on the
+#: same pairs (the stains; 5 of the 36, whose errors are 0.01-1.0).
+TWO_CONTRASTS_BLUR = 5
 
 
 #: ``optimize`` keys of the gradient-structure cost registering on its own: no intensity
