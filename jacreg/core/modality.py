@@ -159,8 +159,8 @@ TWO_CONTRASTS: dict[str, object] = {
 #: 23 bundled multi-modal pairs: mean EPE ratio 0.423 (64) -> 0.379 (16), none newly above
 #: 0.5; 36 large-motion ones (``samples/prealign`` remapped: 25-45 degree rotations and
 #: scales, inverted / non-monotone / T2-like): 0.269 -> 0.213, worst 1.78 -> 1.07. Then 16
-#: -> 5 (with the weight 0.1 above; the schedule runs blur 5, 1, 0, about half the
-#: iterations): 23 pairs 0.370 -> 0.367, above 0.5 9 -> 8 (``128/elastic_t2bias`` 0.53 ->
+#: -> 5 (with the weight 0.1 above; the schedule runs blur 5, 1, 0: mean iterations 143 -> 87
+#: on the 23): 23 pairs 0.370 -> 0.367, above 0.5 9 -> 8 (``128/elastic_t2bias`` 0.53 ->
 #: 0.42), none new; 36 large-motion pairs 0.201 -> 0.192; 8 at 256 px 0.258 -> 0.252. The
 #: ``elastic`` remaps at 128-256 px gain most (0.01-0.12; T2-like 0.53 / 0.51 -> 0.42 /
 #: 0.39): their small motions are lost in the cycles at blur 16-8. The two-stain pair wants
