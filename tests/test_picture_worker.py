@@ -43,11 +43,20 @@ def worker():
     started.stop()
 
 
+def _run_queue(monkeypatch, tmp_path, running: int, load: float = 0.2) -> None:
+    """A ``/proc/loadavg`` whose run queue holds ``running`` tasks (this one included)."""
+    path = tmp_path / "loadavg"
+    path.write_text(f"{load:.2f} {load:.2f} {load:.2f} {running}/300 12345\n", encoding="ascii")
+    monkeypatch.setattr(worker_module, "LOADAVG", str(path))
+    monkeypatch.setattr(worker_module, "RUN_QUEUE_PAUSE_S", 0.0)
+
+
 @pytest.fixture
-def idle(monkeypatch):
+def idle(monkeypatch, tmp_path):
     """An idle machine of 2 cores, whatever the test machine's load."""
     monkeypatch.setattr(worker_module.os, "sched_getaffinity", lambda pid: {0, 1})
     monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (0.2, 0.2, 0.2))
+    _run_queue(monkeypatch, tmp_path, 1)
 
 
 def test_a_worker_is_for_large_enough_images(monkeypatch, idle):
@@ -60,17 +69,41 @@ def test_a_worker_is_for_large_enough_images(monkeypatch, idle):
     assert worker_count((512, 512), "all") == 0
 
 
-def test_no_worker_when_no_core_is_free(monkeypatch, idle):
+def test_no_worker_when_no_core_is_free(monkeypatch, tmp_path, idle):
     monkeypatch.delenv(worker_module.ENVIRONMENT, raising=False)
     assert worker_module.core_free()
-    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (1.2, 0.2, 0.2))
+    _run_queue(monkeypatch, tmp_path, 2)
+    assert worker_module.busy_cores() == 1.0  # the reading process is not counted
     assert worker_module.core_free()  # the registration's core and a free one
-    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (1.6, 3.0, 3.0))
+    _run_queue(monkeypatch, tmp_path, 3)
     assert not worker_module.core_free()
     assert worker_count((512, 512), "all") == 0
     monkeypatch.setenv(worker_module.ENVIRONMENT, "1")  # whatever the load
     assert worker_count((512, 512), "all") == 1
     assert worker_count((64, 64), "all") == 0  # but not for small images
+
+
+def test_the_run_queue_decides_not_the_lagging_load_average(monkeypatch, tmp_path, idle):
+    # right after heavy work: the 1-minute average still high, nothing running now
+    _run_queue(monkeypatch, tmp_path, 1, load=3.5)
+    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (3.5, 3.0, 2.0))
+    assert worker_module.core_free()
+    # a heavy job that has just started: the average still low, two tasks running
+    _run_queue(monkeypatch, tmp_path, 3, load=0.1)
+    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (0.1, 0.1, 0.1))
+    assert not worker_module.core_free()
+
+
+def test_without_a_run_queue_the_load_average_decides(monkeypatch, tmp_path, idle):
+    monkeypatch.setattr(worker_module, "LOADAVG", str(tmp_path / "missing"))
+    assert worker_module.busy_cores() is None
+    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (1.2, 0.2, 0.2))
+    assert worker_module.core_free()
+    monkeypatch.setattr(worker_module.os, "getloadavg", lambda: (1.6, 3.0, 3.0))
+    assert not worker_module.core_free()
+    (tmp_path / "garbled").write_text("1.0 1.0\n", encoding="ascii")
+    monkeypatch.setattr(worker_module, "LOADAVG", str(tmp_path / "garbled"))
+    assert worker_module.busy_cores() is None
 
 
 def test_no_worker_where_no_process_can_start(monkeypatch):

@@ -77,27 +77,60 @@ def worker_count(shape: tuple[int, ...], pictures: str) -> int:
     return 1
 
 
-#: A core counts as free while the 1-minute load average stays this far below the cores.
+#: A core counts as free while the other processes' demand stays this far below the cores.
 FREE_CORE = 0.5
+#: Readings of the run queue (``/proc/loadavg``) that :func:`busy_cores` averages, and the
+#: pause between two (s): 5 readings take about 10 ms, against a worker's second of CPU.
+RUN_QUEUE_SAMPLES, RUN_QUEUE_PAUSE_S = 5, 0.002
+#: Where Linux states the run queue: the 4th field of this file is ``running/total`` tasks.
+LOADAVG = "/proc/loadavg"
+
+
+def busy_cores() -> float | None:
+    """How many cores other tasks are using now: the run queue less this process, averaged.
+
+    The 4th field of ``/proc/loadavg`` counts the tasks running or ready to run at the
+    moment of reading, this one included (hence less 1). Unlike the load averages it
+    does not lag: right after a heavy job the machine reads idle at once, where the
+    1-minute average still showed it busy for a minute or more and kept the worker
+    off. :data:`RUN_QUEUE_SAMPLES` readings are averaged, so that one short-lived
+    task does not decide. None where the file is not there or not understood.
+    """
+    import time
+
+    readings = []
+    for sample in range(RUN_QUEUE_SAMPLES):
+        if sample:
+            time.sleep(RUN_QUEUE_PAUSE_S)
+        try:
+            with open(LOADAVG, encoding="ascii") as handle:
+                running = int(handle.read().split()[3].split("/")[0])
+        except (OSError, ValueError, IndexError):
+            return None
+        readings.append(max(running - 1, 0))
+    return sum(readings) / len(readings)
 
 
 def core_free() -> bool:
-    """Whether a core is free for a worker: load average below the cores less :data:`FREE_CORE`.
+    """Whether a core is free for a worker: other tasks' demand under the cores less FREE_CORE.
 
-    A worker pays only beside the registration, on a core nothing else wants: on a
-    busy machine its start (about a second of CPU) and its drawing compete with the
-    registration and with each other, and the whole command took longer than
-    drawing in one process (measured at a load of 3.7 on 2 cores).
+    The demand is the run queue now (:func:`busy_cores`), or where that is not known
+    the 1-minute load average. A worker pays only beside the registration, on a core
+    nothing else wants: on a busy machine its start (about a second of CPU) and its
+    drawing compete with the registration and with each other, and the whole command
+    took longer than drawing in one process (measured at a load of 3.7 on 2 cores).
     """
     try:
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cores = os.cpu_count() or 1
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):
-        return False  # not known: stay in one process
-    return load < cores - FREE_CORE
+    busy = busy_cores()
+    if busy is None:
+        try:
+            busy = os.getloadavg()[0]
+        except (AttributeError, OSError):
+            return False  # not known: stay in one process
+    return busy < cores - FREE_CORE
 
 
 def start_workers(count: int) -> list[PictureWorker]:
