@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from .config import RunConfig, blur_schedule, core_settings
+from .core import kernels
 from .core.masks import fill_outside, level_mask
 from .core.mesh import (
     full_size_labels,
@@ -198,6 +199,14 @@ def run_schedule(
     (:mod:`jacreg.core.masks`): the outside pixels are filled from the inside
     before any preprocessing, and each level's fields see the level's masks.
     """
+    with kernels.permitted(config.optimize.compiled):  # outside the cycles too (the last state)
+        return _run_schedule(reference, matching, config, solver, callback, reference_mask,
+                             matching_mask)
+
+
+def _run_schedule(reference, matching, config, solver, callback, reference_mask,
+                  matching_mask) -> ScheduleOutcome:
+    """:func:`run_schedule`, with the kernels as the run's ``optimize.compiled`` permits."""
     schedule = blur_schedule(config)
     core = core_settings(config)
     masks = (reference_mask, matching_mask)

@@ -221,6 +221,13 @@ class OptimizeConfig(_Section):
         "at +-0.5 px of the cycle's mesh (the SSD term or none: similarity ncc and mi keep the "
         "analytic one; the numpy path, not the kernels).",
     )
+    compiled: bool = Field(
+        True,
+        description="Run the iteration's compiled kernels (numba, both cores) on meshes of "
+        "2^15 nodes or more where they apply (the same results to float32 rounding); off: "
+        "the numpy path everywhere; off in the thesis preset (JACREG_KERNELS=0 turns them "
+        "off for every run).",
+    )
 
 
 class StopConfig(_Section):
@@ -339,6 +346,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "step_scale": "unit",
             "step_percentile": 99.0,
             "cost_gradient": "analytic",
+            "compiled": False,
             "regularization": {
                 "kind": "neighbour-average",
                 "weight": 1.0,

@@ -5,6 +5,8 @@ rounding), to the slow float64 references of ``test_hot_path`` where they exist,
 and to itself with one and with two threads (identical, bit for bit).
 """
 
+import warnings
+
 import numba
 import numpy as np
 import pytest
@@ -23,7 +25,7 @@ pytestmark = pytest.mark.skipif(not kernels.HAVE_NUMBA, reason="numba not instal
 
 @pytest.fixture(autouse=True)
 def _kernels_on_small_meshes(monkeypatch):
-    """Kernels on (they are opt-in), also on the tests' meshes below their size threshold."""
+    """Kernels on (outside a run: JACREG_KERNELS=1), also on meshes below their size threshold."""
     monkeypatch.setenv("JACREG_KERNELS", "1")
     monkeypatch.setattr(kernels, "MIN_NODES", 0)
 
@@ -128,13 +130,92 @@ def test_fold_check_equals_the_numpy_path(monkeypatch):
         np.testing.assert_array_equal(fast, slow)
 
 
-def test_kernels_are_opt_in_and_skip_small_meshes(monkeypatch):
+def test_kernels_run_where_the_run_permits_and_skip_small_meshes(monkeypatch):
     monkeypatch.setattr(kernels, "MIN_NODES", 1 << 15)
     assert kernels.available(1 << 15) and not kernels.available((1 << 15) - 1)
     monkeypatch.setenv("JACREG_KERNELS", "0")
     assert not kernels.available(1 << 20)
+    with kernels.permitted(True):
+        assert not kernels.available(1 << 20)  # JACREG_KERNELS=0 wins
     monkeypatch.delenv("JACREG_KERNELS")
-    assert kernels.available(1 << 20) == kernels.ENABLED_BY_DEFAULT
+    assert not kernels.available(1 << 20)  # outside a run: only when asked for
+    with kernels.permitted(True):
+        assert kernels.available(1 << 20) == kernels.ENABLED_BY_DEFAULT
+        with kernels.permitted(False):
+            assert not kernels.available(1 << 20)
+        assert kernels.available(1 << 20) == kernels.ENABLED_BY_DEFAULT
+    monkeypatch.setenv("JACREG_KERNELS", "1")
+    with kernels.permitted(False):  # optimize.compiled: false (the thesis preset) wins
+        assert not kernels.available(1 << 20)
+
+
+def _launched(monkeypatch) -> list[str]:
+    """The names of the kernels launched from now on (the real kernels still run)."""
+    names: list[str] = []
+    real = kernels._kernel
+
+    def spy(name):
+        names.append(name)
+        return real(name)
+
+    monkeypatch.setattr(kernels, "_kernel", spy)
+    return names
+
+
+def test_optimize_compiled_off_keeps_a_run_on_the_numpy_path(monkeypatch, smooth_pair):
+    import jacreg
+
+    ref, mat = smooth_pair
+    overrides = {"multiscale.enabled": False, "stop.max_iterations": 3}
+    monkeypatch.delenv("JACREG_KERNELS")
+    launched = _launched(monkeypatch)
+    on = jacreg.register(ref, mat, overrides).field
+    assert {"evaluate_kernel", "rk4_kernel", "neighbour_average_kernel"} <= set(launched)
+    launched.clear()
+    off = jacreg.register(ref, mat, {**overrides, "optimize.compiled": False}).field
+    assert launched == []
+    monkeypatch.setenv("JACREG_KERNELS", "0")
+    np.testing.assert_array_equal(off, jacreg.register(ref, mat, overrides).field)
+    assert np.abs(on - off).max() < 1e-3  # the kernels: the same to float32 rounding
+
+
+def test_the_thesis_preset_pins_the_numpy_path():
+    from jacreg.config import resolve
+
+    assert resolve({"preset": "thesis"}).optimize.compiled is False
+    assert resolve({}).optimize.compiled is True
+
+
+def test_a_cold_cache_is_announced_once(monkeypatch):
+    from jacreg.errors import JacregNotice
+
+    class Cold:
+        @staticmethod
+        def cold():
+            return True
+
+    monkeypatch.setattr(kernels, "_NOTICE_GIVEN", False)
+    with pytest.warns(JacregNotice, match="compiling jacreg's kernels"):
+        kernels._notice_if_cold(Cold)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        kernels._notice_if_cold(Cold)  # once per process
+    from jacreg.core import _compiled
+
+    assert isinstance(_compiled.cold(), bool)
+
+
+def test_threads_of_one_process_may_run_kernels_at_once():
+    """numba's workqueue layer ends a process on concurrent launches; the kernels take turns."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    config, fields, nodes, positions, _ = _state("ngf")
+    expected = evaluate(fields, nodes, positions, config).direction
+    with ThreadPoolExecutor(4) as pool:
+        results = list(pool.map(lambda _: evaluate(fields, nodes, positions, config).direction,
+                                range(40)))
+    for direction in results:
+        np.testing.assert_array_equal(direction, expected)
 
 
 def test_non_finite_positions_are_read_inside_the_fields():

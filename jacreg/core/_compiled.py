@@ -3,11 +3,22 @@
 from __future__ import annotations
 
 import math
+import os
 
+import numba
 import numpy as np
 from numba import njit, prange
 
 from .kernels import DETERMINANT, NGF, NORMALIZED_DETERMINANT  # noqa: F401 - used by the kernels
+
+#: numba's threading layer, unless ``NUMBA_THREADING_LAYER`` names one: ``workqueue``,
+#: whose threads sleep between kernels. With ``omp`` (numba's first choice) they spin,
+#: and a run under load took up to 1.4x the numpy path's time and 1.8x its CPU
+#: (:data:`jacreg.core.kernels.ENABLED_BY_DEFAULT`). It is chosen on the first parallel
+#: launch, so a process that has launched numba threads before keeps its layer.
+THREADING_LAYER = "workqueue"
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = THREADING_LAYER
 
 # error_model numpy: a float division by zero gives inf/nan, as in numpy, instead of a
 # branch and a Python exception per division
@@ -266,3 +277,22 @@ def fold_check_kernel(positions, velocity, ok_upper, ok_lower, flip_upper, flip_
             ok_lower[i, j] = low
             flip_upper[i, j] = up and _cross(ax2, ay2, bx2, by2, cx2, cy2) <= 0
             flip_lower[i, j] = low and _cross(ax2, ay2, cx2, cy2, ex2, ey2) <= 0
+
+
+#: The kernels, for :func:`cold`.
+KERNELS = (evaluate_kernel, rk4_kernel, neighbour_average_kernel, fold_check_kernel)
+
+
+def cold() -> bool:
+    """Whether a kernel has no up-to-date entry in numba's disk cache (its first call compiles).
+
+    Read from the cache's index files (numba's own layout; False where it cannot be
+    read): missing, or older than this source file.
+    """
+    try:
+        source = os.path.getmtime(__file__)
+        indexes = [kernel._cache._cache_file._index_path for kernel in KERNELS]
+        return any(not os.path.exists(path) or os.path.getmtime(path) < source
+                   for path in indexes)
+    except (AttributeError, OSError):
+        return False

@@ -11,10 +11,10 @@ are added up in row order afterwards, so results do not depend on the number
 of threads.
 
 The numpy path stays the reference and the fallback: the kernels are used
-where :func:`available` says so (numba importable, ``JACREG_KERNELS=1``,
-meshes of at least :data:`MIN_NODES` nodes), and only for the
-built-in objectives (:data:`OBJECTIVE_CODES`), which they reproduce to float32
-rounding (``tests/test_kernels.py``). The arithmetic is float32, as on the
+where :func:`available` says so (numba importable, ``JACREG_KERNELS`` not
+``0``, the run's ``optimize.compiled`` on, meshes of at least :data:`MIN_NODES`
+nodes), and only for the built-in objectives (:data:`OBJECTIVE_CODES`), which
+they reproduce to float32 rounding (``tests/test_kernels.py``). The arithmetic is float32, as on the
 numpy path, with the operations in another order. Kernels compile on their
 first call (so a run compiles only the kernels it uses) and are cached on disk
 (``cache=True``).
@@ -22,9 +22,16 @@ first call (so a run compiles only the kernels it uses) and are cached on disk
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import functools
 import importlib
 import importlib.util
 import os
+import threading
+import warnings
+
+from ..errors import JacregNotice
 
 #: Whether numba is installed (found without importing it: importing numba costs about half a
 #: second, which a run on the numpy path, the default, need not pay).
@@ -43,23 +50,55 @@ OBJECTIVE_CODES = {"NormalizedGradientField": NGF,
 MIN_NODES = 1 << 15
 
 
-#: Whether the kernels run when ``JACREG_KERNELS`` is not set. Off for now: on the idle
-#: 2-core machine two threads made an iteration at 512 px 1.3-1.6x faster than the numpy
-#: path, but while other jobs kept the load above the cores they were 1.5-2x slower (one
-#: thread at par), and their float32 operation order lets long chaotic runs (the thesis
-#: preset at 256 px) drift apart; off keeps the default results bit for bit.
-ENABLED_BY_DEFAULT = False
+#: Whether the kernels run when ``JACREG_KERNELS`` is not set (and the run's
+#: ``optimize.compiled`` permits them, :func:`permitted`). On since numba's ``workqueue``
+#: threading layer (:mod:`jacreg.core._compiled`): with the default ``omp`` layer the
+#: threads spin between calls, so under load a run took 1.15-1.4x the numpy path's time
+#: and 1.3-1.8x its CPU; with ``workqueue`` (A/B in alternating processes, load 3.7-4.7 on
+#: 2 cores) 0.98x the numpy path's time at 256 px and 0.85x at 512 px, at the same CPU
+#: time, the same EPE ratios (0.0129 / 0.0128, 0.0064 both). The thesis preset pins the
+#: numpy path (``optimize.compiled: false``): its long chaotic runs at 256 px drift apart
+#: with the kernels' float32 operation order.
+ENABLED_BY_DEFAULT = True
+
+#: Whether the run in this context permits the kernels (``optimize.compiled``; see
+#: :func:`permitted`); None outside a run.
+_PERMITTED: contextvars.ContextVar[bool | None] = contextvars.ContextVar(
+    "jacreg_kernels_permitted", default=None)
+
+
+@contextlib.contextmanager
+def permitted(allowed: bool):
+    """Within the block, the kernels run only if ``allowed`` (a run's ``optimize.compiled``).
+
+    The core's functions decide per call (:func:`available`) without the run's
+    settings; the schedule and the cycle loop set this around their work, so that
+    a run with ``optimize.compiled: false`` (the thesis preset) stays on the numpy
+    path in every evaluation. A context variable: runs in other threads keep
+    their own setting.
+    """
+    token = _PERMITTED.set(bool(allowed))
+    try:
+        yield
+    finally:
+        _PERMITTED.reset(token)
 
 
 def available(nodes: int | None = None) -> bool:
     """Whether the compiled kernels are used (for a mesh of ``nodes`` nodes).
 
-    numba must be importable and ``JACREG_KERNELS=1`` set (or unset with
-    :data:`ENABLED_BY_DEFAULT`), and the mesh at least :data:`MIN_NODES` nodes;
-    ``JACREG_KERNELS=0`` keeps the numpy path.
+    numba must be importable and the mesh at least :data:`MIN_NODES` nodes.
+    ``JACREG_KERNELS=0`` keeps the numpy path everywhere. Within a run
+    (:func:`permitted`) that permits them they are used when ``JACREG_KERNELS=1``
+    or it is unset (:data:`ENABLED_BY_DEFAULT`); a run that does not permit them
+    never uses them; outside a run (a core function called directly, the one
+    evaluation of the results after a run) only with ``JACREG_KERNELS=1``.
     """
     setting = os.environ.get("JACREG_KERNELS", "")
-    if not HAVE_NUMBA or setting == "0" or (setting != "1" and not ENABLED_BY_DEFAULT):
+    run = _PERMITTED.get()
+    if not HAVE_NUMBA or setting == "0" or run is False:
+        return False
+    if setting != "1" and not (run and ENABLED_BY_DEFAULT):
         return False
     return nodes is None or nodes >= MIN_NODES
 
@@ -74,6 +113,45 @@ def objective_code(objective) -> int:
         == "jacreg.core.objectives" else -1
 
 
+#: Serialises the kernel launches of several Python threads: numba's ``workqueue`` layer
+#: (the one :mod:`jacreg.core._compiled` selects) ends the process when two threads
+#: launch parallel kernels at once; each kernel uses both cores anyway.
+_LAUNCH = threading.Lock()
+#: Whether this process has said that it compiles the kernels (once per process).
+_NOTICE_GIVEN = False
+
+
+def _notice_if_cold(module) -> None:
+    """One :class:`~jacreg.errors.JacregNotice` when the kernels are not in numba's disk cache.
+
+    A machine's first large run compiles the kernels it uses (about 13 s of CPU,
+    once; later runs load them in about 0.6 s): the user is told rather than left
+    waiting without a word.
+    """
+    global _NOTICE_GIVEN
+    if _NOTICE_GIVEN or not module.cold():
+        return
+    _NOTICE_GIVEN = True
+    warnings.warn("compiling jacreg's kernels for this machine (once, about 15 s; later runs "
+                  "load them from numba's cache; JACREG_KERNELS=0 skips them)", JacregNotice,
+                  stacklevel=3)
+
+
+@functools.cache
+def _kernel(name: str):
+    """The compiled kernel ``name``, wrapped so that only one thread launches at a time."""
+    module = importlib.import_module("jacreg.core._compiled")
+    _notice_if_cold(module)
+    compiled = getattr(module, name)
+
+    @functools.wraps(compiled)
+    def launch(*args):
+        with _LAUNCH:
+            return compiled(*args)
+
+    return launch
+
+
 def __getattr__(name: str):
     """The compiled kernels (``evaluate_kernel``, ``rk4_kernel``, ...), imported on first use.
 
@@ -81,5 +159,5 @@ def __getattr__(name: str):
     a kernel loads it.
     """
     if name.endswith("_kernel"):
-        return getattr(importlib.import_module("jacreg.core._compiled"), name)
+        return _kernel(name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

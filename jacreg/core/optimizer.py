@@ -16,6 +16,7 @@ contiguous memory.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -366,6 +367,21 @@ def _non_finite_message(iteration: int, velocity: np.ndarray) -> str:
             "optimize.regularization.weight or optimize.step")
 
 
+def kernels_as_configured(function):
+    """``function(fields, nodes, positions, config, ...)`` with the kernels that ``config`` permits.
+
+    ``config.compiled`` (``optimize.compiled``) off keeps every evaluation of the
+    call on the numpy path (:func:`jacreg.core.kernels.permitted`).
+    """
+    @functools.wraps(function)
+    def run(fields, nodes, positions, config, *args, **kwargs):
+        with kernels.permitted(getattr(config, "compiled", True)):
+            return function(fields, nodes, positions, config, *args, **kwargs)
+
+    return run
+
+
+@kernels_as_configured
 def run_cycle(
     fields: ReferenceFields,
     nodes: NodeFeatures,

@@ -83,6 +83,7 @@ class StepSettings:
     step_scale: str = "unit"
     step_percentile: float = 99.0
     cost_gradient: str = "analytic"
+    compiled: bool = True
 
     @classmethod
     def coerce(cls, source: Any) -> StepSettings:
