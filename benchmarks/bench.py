@@ -709,15 +709,16 @@ def whole_command(size: int) -> dict[str, Any]:
 def startup_times() -> dict[str, float]:
     """Fresh-process times: ``import jacreg``; a small kernel run cold (compiling) and warm.
 
-    The kernel run registers a 256 px pair with ``JACREG_KERNELS=1`` and one
+    The kernel run registers a 512 px pair (the kernels' meshes start at
+    :data:`jacreg.core.kernels.MIN_NODES`) with ``JACREG_KERNELS=1`` and one
     iteration per cycle; cold uses an empty ``NUMBA_CACHE_DIR`` (every kernel it
     uses is compiled), warm the same folder again (loaded from the cache); and the
     loading alone (:func:`_kernel_loading_seconds`).
     """
     python = sys.executable
-    run = ("import numpy as np, jacreg; y, x = np.mgrid[0:256, 0:256]; "
-           "a = np.exp(-((x - 120.0) ** 2 + (y - 128.0) ** 2) / 2000.0); "
-           "b = np.exp(-((x - 124.0) ** 2 + (y - 128.0) ** 2) / 2000.0); "
+    run = ("import numpy as np, jacreg; y, x = np.mgrid[0:512, 0:512]; "
+           "a = np.exp(-((x - 240.0) ** 2 + (y - 256.0) ** 2) / 8000.0); "
+           "b = np.exp(-((x - 248.0) ** 2 + (y - 256.0) ** 2) / 8000.0); "
            "jacreg.register(a, b, {'stop.max_iterations': 1, 'multiscale.downsample': False})")
     figures = {"import jacreg": _command_seconds([python, "-c", "import jacreg"])}
     figures["numpy-path run"] = _command_seconds([python, "-c", run], {"JACREG_KERNELS": "0"})
@@ -784,7 +785,7 @@ def scaling_section(data: dict[str, Any]) -> list[str]:
     startup = data.get("startup")
     if startup:
         lines += ["", "### Start-up", "",
-                  "Fresh processes: the import alone; a 256 px run of one iteration per cycle "
+                  "Fresh processes: the import alone; a 512 px run of one iteration per cycle "
                   "on the numpy path; the same with `JACREG_KERNELS=1`, cold (an empty "
                   "`NUMBA_CACHE_DIR`: compilation included) and warm (the cache filled); "
                   "kernel loading is a warm process's first kernel run minus its second, "

@@ -224,7 +224,7 @@ class OptimizeConfig(_Section):
     compiled: bool = Field(
         True,
         description="Run the iteration's compiled kernels (numba, both cores) on meshes of "
-        "2^15 nodes or more where they apply (the same results to float32 rounding); off: "
+        "2^17 nodes or more where they apply (the same results to float32 rounding); off: "
         "the numpy path everywhere; off in the thesis preset (JACREG_KERNELS=0 turns them "
         "off for every run).",
     )

@@ -131,8 +131,8 @@ def test_fold_check_equals_the_numpy_path(monkeypatch):
 
 
 def test_kernels_run_where_the_run_permits_and_skip_small_meshes(monkeypatch):
-    monkeypatch.setattr(kernels, "MIN_NODES", 1 << 15)
-    assert kernels.available(1 << 15) and not kernels.available((1 << 15) - 1)
+    monkeypatch.setattr(kernels, "MIN_NODES", 1 << 17)
+    assert kernels.available(1 << 17) and not kernels.available((1 << 17) - 1)
     monkeypatch.setenv("JACREG_KERNELS", "0")
     assert not kernels.available(1 << 20)
     with kernels.permitted(True):

@@ -45,9 +45,13 @@ OBJECTIVE_CODES = {"NormalizedGradientField": NGF,
 
 
 #: Meshes with fewer nodes take the numpy path: there a kernel's fixed costs (waking the
-#: threads, and compiling it on a machine's first run) outweigh what fusing saves, and
-#: small runs (``make run``'s 32 px example, the samples up to 128 px) compile nothing.
-MIN_NODES = 1 << 15
+#: threads, loading it in a fresh process, compiling it on a machine's first run) outweigh
+#: what fusing saves, and small runs (``make run``'s 32 px example, the samples up to 128 px)
+#: load nothing. 2^17 (a 362 px square): on the 256 px scaling pair (a full-size mesh of
+#: 2^16 nodes) the kernels took 0.90-1.04x the numpy path's time in one process (A/B, load
+#: 4.6-5), not a clear gain against the ~0.5 s a fresh process pays to load them; at 512 px
+#: (2^18) 0.85-0.95x.
+MIN_NODES = 1 << 17
 
 
 #: Whether the kernels run when ``JACREG_KERNELS`` is not set (and the run's
