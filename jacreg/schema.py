@@ -141,7 +141,7 @@ class RegularizationConfig(_Section):
 
 
 class OptimizeConfig(_Section):
-    step: float = Field(0.25, gt=0, le=10, description="Step length h in pixels (the thesis: 0.5).")
+    step: float = Field(0.3, gt=0, le=10, description="Step length h in pixels (the thesis: 0.5).")
     adaptive_step: bool = Field(
         False, description="Per-node h: halve when a node's step reverses, regrow up to step."
     )
@@ -159,7 +159,7 @@ class OptimizeConfig(_Section):
         0.1, ge=1e-6, le=1e3, description="eps of the edge normalisation g / sqrt(|g|^2 + eps^2)."
     )
     intensity_weight: float = Field(
-        30000.0, ge=0, le=1e6,
+        30.0, ge=0, le=1e6,
         description="Weight of an added intensity term (R(p) - M_k)^2 (0 = off)."
     )
     plateau_threshold: float = Field(

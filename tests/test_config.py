@@ -10,7 +10,7 @@ def test_defaults_fill_every_key():
     config = resolve({})
     assert config.mode == "global"
     assert config.stop.patience == 10 and config.stop.max_iterations == 500
-    assert config.optimize.step == 0.25
+    assert config.optimize.step == 0.3
 
 
 def test_thesis_preset_layers_under_the_file():

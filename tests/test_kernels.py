@@ -173,7 +173,7 @@ def test_one_and_two_threads_give_identical_results():
 def test_a_cycle_equals_the_numpy_path(monkeypatch, mode, intensity, median, worst):
     """Eight iterations of a cycle follow the numpy path to float32 rounding.
 
-    With the default intensity weight (30000) the direction of a node near the
+    With a large intensity weight (30000, once the default) the direction of a node near the
     intensity optimum is the sign of ``R(p) - M`` times 60000, whose float32
     rounding differs between the two paths: such nodes (some in ten) part by up
     to a hundredth of a pixel in eight iterations, the rest stay together.

@@ -143,8 +143,10 @@ def test_a_masked_run_ignores_a_corrupted_outside():
     junk_ref, junk_mat = _corrupted(reference, matching)
     # the SSD term for both: similarity auto would switch it off for the unmasked run, whose
     # stripes in opposite phases make the pair look like two contrasts (the masked run's
-    # auto judges the inside only, tested below)
-    config = {**QUICK, "optimize.similarity": "ssd"}
+    # auto judges the inside only, tested below), and a strong one (the weight of 30 the
+    # defaults use leaves the NGF cost more say, and the stripes mislead the unmasked run
+    # less: masked 0.37 px, unmasked 0.50 px)
+    config = {**QUICK, "optimize.similarity": "ssd", "optimize.intensity_weight": 30000.0}
     masked = _register(junk_ref, junk_mat, config, reference_mask=DISK, matching_mask=DISK)
     plain = _register(junk_ref, junk_mat, config)
     pixels = DISK & interior_mask(DISK.shape)
@@ -153,7 +155,7 @@ def test_a_masked_run_ignores_a_corrupted_outside():
         return float(np.linalg.norm(result.field - truth, axis=-1)[pixels].mean())
 
     identity = float(np.linalg.norm(truth, axis=-1)[pixels].mean())
-    # measured: masked 0.38 px, unmasked 1.02 px, identity 0.93 px
+    # measured: masked 0.41 px, unmasked 1.01 px, identity 0.93 px
     assert epe(masked) < 0.6 * identity
     assert epe(masked) < 0.5 * epe(plain)
 

@@ -132,7 +132,7 @@ def test_the_schedule_hands_the_grown_step_to_the_coarse_cycles():
                               "prealign": "none"})
         run_schedule(image, image, config, solver=solver)
         gain = 300 / 256 if scale else 1.0
-        assert steps == {150: pytest.approx(0.25 / 2 * gain), 300: 0.25}
+        assert steps == {150: pytest.approx(0.3 / 2 * gain), 300: 0.3}
 
 
 @pytest.mark.parametrize("size", [1, 2, 3, 10, 11, 1024, 1025])

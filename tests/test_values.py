@@ -339,7 +339,7 @@ def test_validate_checks_sweep_grid_points_and_image_files(runner, write_config,
     sweep = write_config({**paths, "sweep": {"optimize.step": [0.5, 0.25]}}, "sweep.yaml")
     result = runner.invoke(main, ["validate", str(sweep)])
     assert result.exit_code == 0, result.stderr
-    assert yaml.safe_load(result.stdout)["optimize"]["step"] == 0.25  # the base config
+    assert yaml.safe_load(result.stdout)["optimize"]["step"] == 0.3  # the base config
     assert result.stdout.rstrip().endswith("# sweep: 2 grid point(s) over optimize.step, "
                                            "each valid")
     bad = write_config({**paths, "sweep": {"optimize.step": [0.5, 20]}}, "bad.yaml")

@@ -62,12 +62,12 @@ class RegularizationSettings:
 class StepSettings:
     """One iteration's objective and step (config section ``optimize``)."""
 
-    step: float = 0.25
+    step: float = 0.3
     adaptive_step: bool = False
     damping: float = THESIS_DAMPING
     objective: str = "ngf"
     edge_eps: float = 0.1
-    intensity_weight: float = 30000.0
+    intensity_weight: float = 30.0
     plateau_threshold: float = 0.0
     near_zero: float = 1e-9
     fold_guard: bool = True
