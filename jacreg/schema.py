@@ -146,7 +146,7 @@ class OptimizeConfig(_Section):
         False, description="Per-node h: halve when a node's step reverses, regrow up to step."
     )
     damping: float = Field(
-        THESIS_DAMPING, ge=0, le=1e6,
+        1e-4, ge=0, le=1e6,
         description="d_ref of w_d = min(|d|/d_ref, 1); 0 disables damping."
     )
     objective: Literal["determinant", "normalized-determinant", "ngf", "ngf-relative"] = Field(

@@ -155,7 +155,7 @@ def test_a_masked_run_ignores_a_corrupted_outside():
         return float(np.linalg.norm(result.field - truth, axis=-1)[pixels].mean())
 
     identity = float(np.linalg.norm(truth, axis=-1)[pixels].mean())
-    # measured: masked 0.41 px, unmasked 1.01 px, identity 0.93 px
+    # measured: masked 0.41 px, unmasked 1.02 px, identity 0.93 px
     assert epe(masked) < 0.6 * identity
     assert epe(masked) < 0.5 * epe(plain)
 

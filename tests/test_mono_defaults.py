@@ -1,4 +1,4 @@
-"""The mono-modal defaults: a light SSD term (weight 30) and 0.3 px steps (issue 14)."""
+"""The mono-modal defaults: a light SSD term (weight 30), 0.3 px steps, damping 1e-4 (issue 14)."""
 
 from __future__ import annotations
 
@@ -23,10 +23,12 @@ def _sample(pair: str, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def test_the_config_and_the_core_share_the_new_values():
     optimize = resolve({}).optimize
-    assert optimize.intensity_weight == 30.0 and optimize.step == 0.3
-    assert StepSettings().intensity_weight == 30.0 and StepSettings().step == 0.3
+    core = StepSettings()
+    for settings in (optimize, core):
+        assert (settings.intensity_weight, settings.step, settings.damping) == (30.0, 0.3, 1e-4)
     thesis = resolve({"preset": "thesis"}).optimize
-    assert thesis.intensity_weight == 0.0 and thesis.step == 0.5  # the thesis stays exact
+    assert (thesis.intensity_weight, thesis.step) == (0.0, 0.5)  # the thesis stays exact
+    assert thesis.damping == pytest.approx(1 / 255**2)
 
 
 @pytest.mark.slow  # 0.3-0.6 s: two 64 px runs
@@ -35,7 +37,7 @@ def test_the_config_and_the_core_share_the_new_values():
 def test_the_light_ssd_term_beats_the_heavy_one_on_real_images(pair, factor):
     """The weight 30 against the former 30000, the rest the defaults.
 
-    Measured: histology 0.071 against 0.092, photograph 0.020 against 0.035 (EPE
+    Measured: histology 0.071 against 0.092, photograph 0.019 against 0.033 (EPE
     ratio); the gain is on deformable and textured pairs (README, defaults).
     """
     reference, matching, truth = _sample(pair, 64)

@@ -64,7 +64,7 @@ class StepSettings:
 
     step: float = 0.3
     adaptive_step: bool = False
-    damping: float = THESIS_DAMPING
+    damping: float = 1e-4
     objective: str = "ngf"
     edge_eps: float = 0.1
     intensity_weight: float = 30.0
