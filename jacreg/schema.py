@@ -209,7 +209,7 @@ class OptimizeConfig(_Section):
         "unit",
         description="A node's own step length: h for every node (unit), or h min(|grad c_k| / "
         "P, 1) with P the step_percentile of the cost gradient's norm over the moving nodes "
-        "(percentile: weak, noisy gradients move less; the numpy path, not the kernels).",
+        "(percentile: weak, noisy gradients move less).",
     )
     step_percentile: float = Field(
         99.0, gt=0, le=100,

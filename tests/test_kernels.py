@@ -75,6 +75,26 @@ def test_evaluation_equals_the_numpy_path(monkeypatch, objective, intensity, pla
     assert fast.total_cost == pytest.approx(slow.cost.sum(dtype=np.float64), rel=1e-6)
 
 
+@pytest.mark.parametrize("objective", OBJECTIVES)
+def test_percentile_steps_run_in_the_kernels_with_the_numpy_path_strength(monkeypatch,
+                                                                            objective):
+    """``step_scale: percentile`` (the default): the kernels give |grad c| as the numpy path."""
+    config, fields, nodes, positions, _ = _state(objective, intensity=30.0,
+                                                 step_scale="percentile", step_percentile=50.0)
+    fast, slow = _both(monkeypatch, lambda: evaluate(fields, nodes, positions, config))
+    assert fast.sad is not None and slow.sad is None  # the first ran in the kernel
+    assert fast.strength is not None and fast.strength.dtype == np.float32
+    np.testing.assert_allclose(fast.strength, slow.strength, rtol=1e-4,
+                               atol=1e-6 * slow.strength.max())
+    steps = _both(monkeypatch, lambda: gradient_step(fields, nodes, positions, fast, config))
+    agree = np.abs(steps[0] - steps[1]).max(axis=-1) < 1e-4
+    assert agree.mean() > 0.99
+    # the step scale is in effect: the weaker half of the gradients take shorter steps than h
+    lengths = np.hypot(steps[0][..., 0], steps[0][..., 1])
+    assert lengths.max() > 0.9 * config.step
+    assert np.percentile(lengths, 30) < 0.9 * config.step
+
+
 @pytest.mark.parametrize(("objective", "intensity"), [
     ("determinant", 0.0), ("ngf", 0.0), ("ngf", 1000.0), ("normalized-determinant", 50.0)])
 def test_evaluation_equals_the_float64_formulas(objective, intensity):

@@ -86,7 +86,8 @@ def _evaluation(reference, matching, **keys):
     return evaluate(fields, nodes, positions, config), nodes, config
 
 
-def test_the_evaluation_carries_the_cost_gradient_norm_on_the_numpy_path():
+def test_the_evaluation_carries_the_cost_gradient_norm_on_the_numpy_path(monkeypatch):
+    monkeypatch.setenv("JACREG_KERNELS", "0")
     reference, matching, _ = _sample(32, "elastic_inverted")
     scaled, nodes, config = _evaluation(reference, matching, step_scale="percentile")
     assert not compiled_applies(nodes, config, reference.size)

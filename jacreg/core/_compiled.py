@@ -68,7 +68,10 @@ def _channel(flat, c, b00, b01, b10, b11, w00, w01, w10, w11):
 
 @_inline
 def _node(values, derivs, m_x, m_y, m_value, m_norm, h, w, k, x, y, code, weight, plateau):
-    """Node ``k``'s ``(direction_x, direction_y, det, cost, free)`` at ``(x, y)``, float32.
+    """Node ``k``'s ``(direction_x, direction_y, det, cost, free, strength)`` at ``(x, y)``.
+
+    Float32; ``strength`` is the cost gradient's norm ``|grad c_k|`` before the
+    normalisation (what ``optimize.step_scale: percentile`` scales the step by).
 
     The arithmetic of :func:`jacreg.core.objectives.evaluate_rows`; ``values`` and
     ``derivs`` are the flattened ``(h, w, 4)`` reference fields, the node arrays flat.
@@ -120,31 +123,35 @@ def _node(values, derivs, m_x, m_y, m_value, m_norm, h, w, k, x, y, code, weight
     inverse = _F0
     if norm > _TINY and not free:
         inverse = -_F1 / norm
-    return grad_x * inverse, grad_y * inverse, det, cost, free
+    return grad_x * inverse, grad_y * inverse, det, cost, free, norm
 
 
 @_jit
 def evaluate_kernel(values, derivs, m_x, m_y, m_value, m_norm, h, w, positions, code, weight,
-                    plateau, direction, det, cost, free, row_sad, row_cost):
+                    plateau, direction, det, cost, free, strength, with_strength, row_sad,
+                    row_cost):
     """The objective at every node's position, in place into the flat output arrays.
 
     All arrays are flat (node ``k = i w + j``; ``positions`` and ``direction``
-    interleave x and y); ``row_sad`` and ``row_cost`` (h,) float64 get each row's
-    sum of ``|det|`` and of the cost (the iteration record's SAD and total cost,
-    without another pass).
+    interleave x and y); ``strength`` gets ``|grad c_k|`` when ``with_strength``
+    (else it is not touched and may be of any size); ``row_sad`` and ``row_cost``
+    (h,) float64 get each row's sum of ``|det|`` and of the cost (the iteration
+    record's SAD and total cost, without another pass).
     """
     for i in prange(h):
         sad = 0.0
         total = 0.0
         for k in range(i * w, (i + 1) * w):
-            d_x, d_y, d, c, f = _node(values, derivs, m_x, m_y, m_value, m_norm, h, w, k,
-                                      positions[2 * k], positions[2 * k + 1], code, weight,
-                                      plateau)
+            d_x, d_y, d, c, f, g = _node(values, derivs, m_x, m_y, m_value, m_norm, h, w, k,
+                                         positions[2 * k], positions[2 * k + 1], code, weight,
+                                         plateau)
             direction[2 * k] = d_x
             direction[2 * k + 1] = d_y
             det[k] = d
             cost[k] = c
             free[k] = f
+            if with_strength:
+                strength[k] = g
             sad += abs(d)
             total += c
         row_sad[i] = sad
@@ -170,21 +177,21 @@ def rk4_kernel(values, derivs, m_x, m_y, m_value, m_norm, h, w, positions, k1, w
         for j in range(w):
             k = first + j
             half = (h_step if uniform else lengths[k]) / _F2
-            b_x[j], b_y[j], _, _, _ = _node(
+            b_x[j], b_y[j], _, _, _, _ = _node(
                 values, derivs, m_x, m_y, m_value, m_norm, h, w, k,
                 positions[2 * k] + k1[2 * k] * half, positions[2 * k + 1] + k1[2 * k + 1] * half,
                 code, weight, plateau)
         for j in range(w):
             k = first + j
             half = (h_step if uniform else lengths[k]) / _F2
-            c_x[j], c_y[j], _, _, _ = _node(
+            c_x[j], c_y[j], _, _, _, _ = _node(
                 values, derivs, m_x, m_y, m_value, m_norm, h, w, k,
                 positions[2 * k] + b_x[j] * half, positions[2 * k + 1] + b_y[j] * half,
                 code, weight, plateau)
         for j in range(w):
             k = first + j
             length = h_step if uniform else lengths[k]
-            e_x, e_y, _, _, _ = _node(
+            e_x, e_y, _, _, _, _ = _node(
                 values, derivs, m_x, m_y, m_value, m_norm, h, w, k,
                 positions[2 * k] + c_x[j] * length, positions[2 * k + 1] + c_y[j] * length,
                 code, weight, plateau)

@@ -237,12 +237,10 @@ def compiled_applies(nodes: NodeFeatures, config: StepSettings, count: int) -> b
 
     Only for the built-in objectives, and only with the SSD intensity term: the kernels
     fuse that term inline and know nothing of the ``ncc``/``mi`` states, which would
-    otherwise be silently replaced by SSD. Nor do they return the cost gradient's
-    strength that ``optimize.step_scale: percentile`` scales the steps by.
+    otherwise be silently replaced by SSD; and only for the analytic cost gradient.
     """
     return (nodes.similarity is None and kernels.objective_code(objective_of(config)) >= 0
-            and config.step_scale == "unit" and config.cost_gradient == "analytic"
-            and kernels.available(count))
+            and config.cost_gradient == "analytic" and kernels.available(count))
 
 
 def kernel_arguments(fields: ReferenceFields, nodes: NodeFeatures, config: StepSettings
@@ -272,15 +270,20 @@ def _evaluate_compiled(fields: ReferenceFields, nodes: NodeFeatures, positions: 
     det, cost = np.empty(shape, np.float32), np.empty(shape, np.float32)
     free = np.empty(shape, bool)
     row_sad, row_cost = np.empty(shape[0]), np.empty(shape[0])
+    # the first stage's |grad c| scales the step (optimize.step_scale), as on the numpy path
+    with_strength = config.step_scale != "unit" and not direction_only
+    strength = np.empty(shape if with_strength else (1,), np.float32)
     kernels.evaluate_kernel(*kernel_arguments(fields, nodes, config), positions.reshape(-1),
                             *kernel_settings(config), direction.reshape(-1), det.reshape(-1),
-                            cost.reshape(-1), free.reshape(-1), row_sad, row_cost)
+                            cost.reshape(-1), free.reshape(-1), strength.reshape(-1),
+                            with_strength, row_sad, row_cost)
     signed = objective_of(config).signed
     return Evaluation(
         det=None if direction_only and not signed else det,
         cost=None if direction_only else cost,
         direction=direction,
         free=free if config.plateau_threshold > 0 else None,
+        strength=strength if with_strength else None,
         sad=float(row_sad.sum()), total_cost=float(row_cost.sum()))
 
 
