@@ -94,6 +94,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "default, gradient structure alone (GRADIENT_STRUCTURE_ALONE)": {
         **{f"optimize.{key}": value for key, value in GRADIENT_STRUCTURE_ALONE.items()},
         "preprocess.blur.count": GRADIENT_STRUCTURE_BLUR},
+    # the defaults' steps before percentile scaling (every node h per iteration)
+    "default, unit steps": {"optimize.step_scale": "unit"},
     "default, fixed sigma": {"optimize.regularization.scale_with_blur": False},
     "default, single scale": {"multiscale.enabled": False},
     "default, full-size cycles": {"multiscale.downsample": False},

@@ -25,8 +25,8 @@ import jacreg
 NOISE_LEVELS = (0.01, 0.02)
 
 #: Variants (names of the bench's VARIANTS) run on the noisy pairs.
-NOISE_VARIANTS = ("default", "opencv-dis", "opencv-farneback", "simpleitk-demons",
-                  "simpleitk-bspline")
+NOISE_VARIANTS = ("default", "default, unit steps", "opencv-dis", "opencv-farneback",
+                  "simpleitk-demons", "simpleitk-bspline")
 
 #: The pairs whose reference is also registered against itself (with noise on each side).
 STILL_PAIRS = ("phantom_rot10", "photo_translation", "histology_elastic")

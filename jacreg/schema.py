@@ -206,13 +206,13 @@ class OptimizeConfig(_Section):
         "Runge-Kutta 4 (4 evaluations per iteration), Heun (2) or Euler (1).",
     )
     step_scale: Literal["unit", "percentile"] = Field(
-        "unit",
+        "percentile",
         description="A node's own step length: h for every node (unit), or h min(|grad c_k| / "
         "P, 1) with P the step_percentile of the cost gradient's norm over the moving nodes "
         "(percentile: weak, noisy gradients move less).",
     )
     step_percentile: float = Field(
-        99.0, gt=0, le=100,
+        50.0, gt=0, le=100,
         description="Percentile P of |grad c| that takes a full step h (step_scale: percentile).",
     )
     cost_gradient: Literal["analytic", "difference"] = Field(

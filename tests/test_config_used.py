@@ -30,7 +30,7 @@ def _yaml(path) -> dict:
 def test_config_changes_lists_only_the_keys_that_differ():
     given = resolve({})
     used = resolve({"optimize": {"similarity": "mi", "step": 0.4}})
-    assert config_changes(given, used) == ["optimize.step: 0.25 -> 0.4",
+    assert config_changes(given, used) == [f"optimize.step: {given.optimize.step} -> 0.4",
                                            "optimize.similarity: auto -> mi"]
     assert config_changes(given, given) == []
 

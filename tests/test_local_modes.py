@@ -69,8 +69,11 @@ def test_local_rigid_decouples_regions_and_global_does_not():
     signs and crossings stay) but changes the node's own step. In the local
     modes no node outside the region may notice; in global mode its neighbours do.
     """
+    # unit steps: the percentile of step_scale: percentile is one figure of the whole mesh,
+    # so a region's strengths would also scale its neighbours' steps (not the coupling here)
     config = OptimizeConfig.model_validate({
         "objective": "determinant", "intensity_weight": 0.0, "fold_guard": False,
+        "step_scale": "unit",
         "regularization": {"kind": "neighbour-average", "elastic_sigma": 0.0},
     })
     fields, nodes, (ref_x, ref_y) = _sample_setup(config)

@@ -101,7 +101,7 @@ def test_stop_reasons_and_iteration_cap():
     ref, mat = _pair()
     result = jacreg.register(ref, mat, {"multiscale.enabled": False, "preprocess.blur.count": 2,
                                         "stop.max_iterations": 7, "stop.patience": 1000,
-                                        "stop.tol": 0.0})
+                                        "stop.tol": 0.0, "stop.net_tol": 0.0})
     assert result.cycles[0].iterations == 7
     assert result.cycles[0].stop_reason == "max-iterations"
     assert len(result.history) == 8  # the starting state plus seven iterations

@@ -91,7 +91,7 @@ def test_the_evaluation_carries_the_cost_gradient_norm_on_the_numpy_path(monkeyp
     reference, matching, _ = _sample(32, "elastic_inverted")
     scaled, nodes, config = _evaluation(reference, matching, step_scale="percentile")
     assert not compiled_applies(nodes, config, reference.size)
-    unit, _, _ = _evaluation(reference, matching)
+    unit, _, _ = _evaluation(reference, matching, step_scale="unit")
     assert unit.strength is None
     # same direction as the unit evaluation; |grad c| > 0 exactly where a direction is defined
     np.testing.assert_allclose(scaled.direction, unit.direction, atol=1e-5)
@@ -125,7 +125,8 @@ def test_the_difference_gradient_points_where_the_analytic_one_does_on_a_smooth_
 
 
 def test_the_keys_are_config_keys_and_the_thesis_pins_unit_steps():
-    assert resolve({}, {}).optimize.step_scale == "unit"
+    assert (resolve({}, {}).optimize.step_scale, resolve({}, {}).optimize.step_percentile) == (
+        "percentile", 50.0)
     assert resolve({}, {}).optimize.cost_gradient == "analytic"
     assert resolve({"preset": "thesis"}, {}).optimize.step_scale == "unit"
     step = core_settings(resolve({}, {"optimize.step_scale": "percentile",

@@ -189,6 +189,11 @@ GRADIENT_STRUCTURE_ALONE: dict[str, object] = {
     "edge_eps": 2.0,
     "damping": 0.02,
     "cost_gradient": "difference",
+    # measured with unit steps of 0.25 px, pinned since the defaults moved to percentile
+    # steps of 0.3 px: those give it 0.0987 / 0.0698 / 0.458 (record / real / multi)
+    # against 0.0961 / 0.0715 / 0.461
+    "step": 0.25,
+    "step_scale": "unit",
 }
 
 #: ``preprocess.blur.count`` that goes with :data:`GRADIENT_STRUCTURE_ALONE`: the

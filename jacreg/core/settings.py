@@ -80,8 +80,8 @@ class StepSettings:
     mi_bins: int = 16
     max_displacement: float = 0.25
     integrator: str = "rk4"
-    step_scale: str = "unit"
-    step_percentile: float = 99.0
+    step_scale: str = "percentile"
+    step_percentile: float = 50.0
     cost_gradient: str = "analytic"
     compiled: bool = True
 
