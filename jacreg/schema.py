@@ -205,11 +205,12 @@ class OptimizeConfig(_Section):
         description="Scheme of a node's own step along the unit descent direction: classical "
         "Runge-Kutta 4 (4 evaluations per iteration), Heun (2) or Euler (1).",
     )
-    step_scale: Literal["unit", "percentile"] = Field(
-        "percentile",
+    step_scale: Literal["unit", "percentile", "auto"] = Field(
+        "auto",
         description="A node's own step length: h for every node (unit), or h min(|grad c_k| / "
         "P, 1) with P the step_percentile of the cost gradient's norm over the moving nodes "
-        "(percentile: weak, noisy gradients move less).",
+        "(percentile: weak, noisy gradients move less); auto: percentile in global mode, unit "
+        "in the local modes (one mesh-wide P would couple their regions).",
     )
     step_percentile: float = Field(
         50.0, gt=0, le=100,

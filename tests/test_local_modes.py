@@ -69,8 +69,8 @@ def test_local_rigid_decouples_regions_and_global_does_not():
     signs and crossings stay) but changes the node's own step. In the local
     modes no node outside the region may notice; in global mode its neighbours do.
     """
-    # unit steps: the percentile of step_scale: percentile is one figure of the whole mesh,
-    # so a region's strengths would also scale its neighbours' steps (not the coupling here)
+    # unit steps, as a local cycle settles the default step_scale: auto (the mesh-wide
+    # percentile would couple the regions; the cycle-level test below runs the default)
     config = OptimizeConfig.model_validate({
         "objective": "determinant", "intensity_weight": 0.0, "fold_guard": False,
         "step_scale": "unit",
@@ -97,6 +97,39 @@ def test_local_rigid_decouples_regions_and_global_does_not():
         assert not np.allclose(before[region], after[region])
         same_outside = np.array_equal(before[~region], after[~region])
         assert same_outside is outside_equal
+
+
+@pytest.mark.parametrize("step_scale", ["auto", "percentile"])
+def test_a_local_cycle_with_the_default_step_scale_keeps_regions_apart(step_scale):
+    """One local-rigid iteration under the default ``step_scale: auto``: the nodes outside
+    a region whose images changed move exactly as before. An explicit ``percentile``
+    (one P over the whole mesh) couples them, which is why auto takes unit steps there."""
+    config = OptimizeConfig.model_validate({
+        "objective": "determinant", "intensity_weight": 0.0, "fold_guard": False,
+        "step_scale": step_scale,
+        "regularization": {"kind": "neighbour-average", "elastic_sigma": 0.0},
+    })
+    fields, nodes, (ref_x, ref_y) = _sample_setup(config)
+    start = identity_positions(nodes.m_x.shape)
+    current = evaluate(fields, nodes, start, config)
+    labels, _ = label_regions(decompose(current.det, start, config.near_zero).classes)
+    sizes = np.bincount(labels.ravel())
+    sizes[0] = 0
+    region = labels == np.argmax(sizes)
+    changed = dataclasses.replace(
+        nodes,
+        m_x=np.where(region, nodes.m_x + 3.0 * ref_x, nodes.m_x).astype(np.float32),
+        m_y=np.where(region, nodes.m_y + 3.0 * ref_y, nodes.m_y).astype(np.float32),
+    )
+    stop = StopConfig(max_iterations=1, patience=100, tol=0.0, net_tol=0.0)
+    before = run_cycle(fields, nodes, start, config, stop, "local-rigid").positions
+    after = run_cycle(fields, changed, start, config, stop, "local-rigid").positions
+    assert not np.allclose(before[region], after[region])
+    outside = np.abs(before[~region] - after[~region]).max()
+    if step_scale == "auto":
+        assert outside < 1e-6  # float32 rounding of one sum at most
+    else:
+        assert outside > 1e-3
 
 
 @pytest.mark.parametrize(("mode", "frozen"), [("local-rigid", True), ("local-non-rigid", False)])

@@ -126,7 +126,7 @@ def test_the_difference_gradient_points_where_the_analytic_one_does_on_a_smooth_
 
 def test_the_keys_are_config_keys_and_the_thesis_pins_unit_steps():
     assert (resolve({}, {}).optimize.step_scale, resolve({}, {}).optimize.step_percentile) == (
-        "percentile", 50.0)
+        "auto", 50.0)
     assert resolve({}, {}).optimize.cost_gradient == "analytic"
     assert resolve({"preset": "thesis"}, {}).optimize.step_scale == "unit"
     step = core_settings(resolve({}, {"optimize.step_scale": "percentile",

@@ -147,7 +147,8 @@ TWO_CONTRASTS: dict[str, object] = {
     "intensity_weight": 0.1,
     "objective": "ngf-relative",
     "damping": 0.2,
-    "step_scale": "percentile",
+    # steps h min(|grad c_k| / P50, 1): the defaults' step scale (auto: percentile in
+    # global mode, unit in the local modes, whose regions one mesh-wide P would couple)
     "step_percentile": 50.0,
     "step": 0.4,
 }

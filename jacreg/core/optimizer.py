@@ -16,6 +16,7 @@ contiguous memory.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -40,7 +41,7 @@ from .objectives import (
 )
 from .regularizers import clip_inside, regularizer_of, smooth_field
 from .sampling import as_complex, as_vectors, row_bands
-from .settings import StepSettings, StopSettings
+from .settings import StepSettings, StopSettings, settled_step_scale
 
 
 def damping_weight(cost: np.ndarray, d_ref: float) -> np.ndarray:
@@ -96,7 +97,8 @@ def gradient_step(
         weight[current.free] = 0.0
     if nodes.passive is not None:  # outside the matching mask: no data force (core.masks)
         weight[nodes.passive] = 0.0
-    if config.step_scale == "percentile" and current.strength is not None:
+    # "auto" here (a call outside a cycle, which settles it by mode): the global mode's choice
+    if config.step_scale in ("percentile", "auto") and current.strength is not None:
         weight *= strength_weight(current.strength, weight > 0, config.step_percentile)
     integrator = config.integrator
     if integrator not in INTEGRATORS:
@@ -420,10 +422,13 @@ def run_cycle(
     import time
 
     positions = positions.astype(np.float32, copy=True)
+    coupling = coupling_of(mode)
+    config = StepSettings.coerce(config)
+    config = dataclasses.replace(
+        config, step_scale=settled_step_scale(config.step_scale, coupling.decoupled))
     current = evaluate(fields, nodes, positions, config)
     decomposition = decompose(current.det, positions, config.near_zero)
     first = decomposition
-    coupling = coupling_of(mode)
     records = [_record(0, current, 0.0, decomposition.classes, count_regions)]
     snapshots = [(0, positions.copy())] if snapshot_every else []
     rule = SadOscillation(stop, records[0].cost, positions)

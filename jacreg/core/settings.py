@@ -80,7 +80,7 @@ class StepSettings:
     mi_bins: int = 16
     max_displacement: float = 0.25
     integrator: str = "rk4"
-    step_scale: str = "percentile"
+    step_scale: str = "auto"
     step_percentile: float = 50.0
     cost_gradient: str = "analytic"
     compiled: bool = True
@@ -89,6 +89,19 @@ class StepSettings:
     def coerce(cls, source: Any) -> StepSettings:
         """``source`` itself if it is one, else the settings read from its attributes."""
         return _from_attributes(cls, source, {"regularization": RegularizationSettings})
+
+
+def settled_step_scale(step_scale: str, decoupled: bool) -> str:
+    """``optimize.step_scale`` with ``auto`` decided: ``percentile`` in global mode, else ``unit``.
+
+    The percentile ``P`` of ``|grad c|`` is one figure of the whole mesh; in the local
+    modes (``decoupled``) it would let the images inside one region change the steps
+    outside it, which the decomposition must not (METHOD section 4), so they take
+    unit steps.
+    """
+    if step_scale != "auto":
+        return step_scale
+    return "unit" if decoupled else "percentile"
 
 
 @dataclass(frozen=True)

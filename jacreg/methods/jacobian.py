@@ -11,9 +11,12 @@ import time
 import numpy as np
 
 from ..config import OptimizeConfig, RunConfig
+from ..core import kernels
+from ..core.couplings import coupling_of
 from ..core.mesh import identity_positions, render
 from ..core.modality import TWO_CONTRASTS, TWO_CONTRASTS_BLUR, ModalityCheck, check_modality
 from ..core.objectives import evaluate
+from ..core.settings import settled_step_scale
 from ..result import CycleSummary, Registration, compute_metrics, history_row
 from ..schedule import Callback, CycleEnd, ScheduleOutcome, run_schedule
 
@@ -51,14 +54,17 @@ def register_jacobian(
     started = time.perf_counter()
     chosen, check = resolve_similarity(reference, matching, config, reference_mask,
                                        matching_mask)
+    chosen = _settled(chosen)
     outcome = run_schedule(reference, matching, chosen, callback=callback,
                            reference_mask=reference_mask, matching_mask=matching_mask)
     cycles = outcome.cycles
     original = identity_positions(reference.shape)
     final = cycles[-1].positions
-    # the objective's figures first, so the fields are freed before the rendering
-    sad_start, cost_start = _objective_totals(outcome, original, chosen.optimize)
-    sad_end, cost_end = _objective_totals(outcome, final, chosen.optimize)
+    # the objective's figures first, so the fields are freed before the rendering; on the
+    # path the run took (the thesis preset's numpy path even with JACREG_KERNELS=1)
+    with kernels.permitted(chosen.optimize.compiled):
+        sad_start, cost_start = _objective_totals(outcome, original, chosen.optimize)
+        sad_end, cost_end = _objective_totals(outcome, final, chosen.optimize)
     outcome.fields = outcome.nodes = None
     rendering = render(matching, final)
     history, snapshots = _history(cycles)
@@ -126,6 +132,18 @@ def resolve_similarity(reference: np.ndarray, matching: np.ndarray, config: RunC
                 update={"blur": blur.model_copy(update={"count": TWO_CONTRASTS_BLUR})})
     changed["optimize"] = config.optimize.model_copy(update=update)
     return config.model_copy(update=changed), check
+
+
+def _settled(config: RunConfig) -> RunConfig:
+    """``config`` with ``optimize.step_scale: auto`` decided by the mode (as the cycles do).
+
+    So that ``config_used`` says what ran (:func:`jacreg.core.settings.settled_step_scale`).
+    """
+    scale = settled_step_scale(config.optimize.step_scale, coupling_of(config.mode).decoupled)
+    if scale == config.optimize.step_scale:
+        return config
+    return config.model_copy(update={
+        "optimize": config.optimize.model_copy(update={"step_scale": scale})})
 
 
 def similarity_used(optimize: OptimizeConfig) -> str:
