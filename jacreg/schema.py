@@ -104,7 +104,7 @@ class MultiscaleConfig(_Section):
         "image px at every level).",
     )
     first_downsample_sigma: float = Field(
-        1.5,
+        1.0,
         gt=0,
         le=1e3,
         description="downsample_sigma for the first halving, from full size to f = 2: a "

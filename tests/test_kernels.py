@@ -297,7 +297,7 @@ def test_level_choice_scales_with_the_image():
     schedule = range(64, -1, -4)  # the default linear schedule
     for side in (64, 128, 256):  # the blur's own width picks the level
         assert [level_factor(b, (side, side), levels) for b in schedule] == [
-            2 if b >= 20 else 1 for b in schedule]  # first_downsample_sigma 1.5
+            2 if b >= 8 else 1 for b in schedule]  # first_downsample_sigma 1.0
     for side in (512, 1024, 2048):
         factors = [level_factor(b, (side, side), levels) for b in schedule]
         assert side // factors[0] == 128  # the coarsest mesh is a fixed fraction of the image

@@ -42,25 +42,31 @@ def test_level_factor(blur, shape, sigma, expected):
 
 
 @pytest.mark.parametrize(("blur", "side", "expected"), [
-    (28, 256, 2),   # sqrt(14) = 3.7 px: 1.87 half-size px, over 1.5 (under 2: full size before)
-    (20, 256, 2),   # 1.58 half-size px
-    (16, 256, 1),   # 1.41: full size
+    (28, 256, 2),   # sqrt(14) = 3.7 px: 1.87 half-size px, over 1.0 (under 2: full size before)
+    (16, 256, 2),   # 1.41 half-size px
+    (8, 256, 2),    # 1.0: the threshold itself
+    (4, 256, 1),    # 0.71: full size
     (64, 256, 2),   # f = 4 still needs downsample_sigma: 1.41 quarter-size px is too few
     (28, 128, 2),
 ])
 def test_the_first_halving_has_its_own_lower_threshold(blur, side, expected):
     config = MultiscaleConfig()
-    assert (config.first_downsample_sigma, config.downsample_sigma) == (1.5, 2.0)
+    assert (config.first_downsample_sigma, config.downsample_sigma) == (1.0, 2.0)
     assert level_factor(blur, (side, side), config) == expected
 
 
-@pytest.mark.parametrize("side", [512, 1024, 2048])
-def test_the_first_threshold_leaves_the_levels_over_256_px_as_they_were(side):
-    # above 256 px the blur is scaled with the side and finest_side keeps f >= side / 512:
-    # every blur count of the default schedule gets the factor downsample_sigma alone gives
+@pytest.mark.parametrize("side", [256, 512, 1024, 2048])
+def test_the_first_threshold_only_moves_full_size_cycles_to_half_size(side):
+    # the lower first threshold changes no level below the first halving: a cycle that
+    # downsample_sigma alone puts at f >= 2 keeps its f (above 256 px the blur is scaled
+    # with the side and finest_side keeps f >= side / 512, so from 1024 px nothing changes)
     new, old = MultiscaleConfig(), MultiscaleConfig(first_downsample_sigma=2.0)
-    assert [level_factor(b, (side, side), new) for b in range(0, 65, 4)] == [
-        level_factor(b, (side, side), old) for b in range(0, 65, 4)]
+    for blur in range(0, 65, 4):
+        before, after = (level_factor(blur, (side, side), c) for c in (old, new))
+        assert after == before or (before == 1 and after == 2)
+    if side >= 1024:
+        assert [level_factor(b, (side, side), new) for b in range(0, 65, 4)] == [
+            level_factor(b, (side, side), old) for b in range(0, 65, 4)]
 
 
 def test_level_factor_off():
@@ -203,7 +209,8 @@ def test_downsampled_run_recovers_a_translation_and_reports_full_size(smooth_pai
     for downsampled in (True, False):
         result = jacreg.register(reference, matching, {
             "multiscale.downsample": downsampled, "preprocess.blur.count": 48,
-            "multiscale.step": 8, "multiscale.skip_quiet": 0}, ground_truth=truth)
+            "multiscale.step": 8, "multiscale.skip_quiet": 0,
+            "multiscale.first_downsample_sigma": 1.5}, ground_truth=truth)
         outcome[downsampled] = result
     on = outcome[True]
     assert [c["downsample"] for c in on.metrics["cycles"]] == [2, 2, 2, 2, 1, 1, 1]  # 48 .. 24

@@ -166,7 +166,8 @@ def smooth_pair_64(smooth_pair):
 ])
 def test_a_quiet_downsampled_level_skips_to_the_next_level(smooth_pair_64, levels, ran, skipped):
     config = resolve({}, {"multiscale.schedule": LEVELS, "prealign": "none",
-                          "multiscale.skip_quiet_levels": levels})
+                          "multiscale.skip_quiet_levels": levels,
+                          "multiscale.first_downsample_sigma": 1.5})  # blur 8 at full size
     events = []
     outcome = run_schedule(*smooth_pair_64, config, solver=_quiet_solver, callback=events.append)
     assert [c.blur for c in outcome.cycles] == ran

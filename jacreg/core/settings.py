@@ -179,7 +179,7 @@ class MultiscaleSettings:
     blur_on_level: bool = True
     finest_side: int = 512
     scale_step: bool = True
-    first_downsample_sigma: float = 1.5
+    first_downsample_sigma: float = 1.0
 
     @classmethod
     def coerce(cls, source: Any) -> MultiscaleSettings:
