@@ -49,8 +49,13 @@ import noisy_pairs  # beside this script (its folder is on sys.path when it runs
 import numpy as np
 
 import jacreg
+from jacreg.core.kernels import THREADING_LAYER
 from jacreg.core.modality import GRADIENT_STRUCTURE_ALONE, GRADIENT_STRUCTURE_BLUR
 from jacreg.methods import as_config
+
+# the compiled kernels' threading layer as `jacreg run` chooses it, before numba loads (it
+# loads with the first kernel; the library leaves the layer to the program it runs in)
+os.environ.setdefault("NUMBA_THREADING_LAYER", THREADING_LAYER)
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = ROOT / "samples"

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import signal
 import sys
 import threading
@@ -21,6 +22,7 @@ import click
 
 from ._version import __version__
 from .config import dump_yaml, load_config, load_yaml, resolve
+from .core.kernels import THREADING_LAYER
 from .errors import JacregError, JacregNotice, JacregWarning, UsageError
 from .io import check_input_files
 
@@ -136,6 +138,9 @@ def _warnings_as_lines():
 @click.pass_context
 def main(ctx: click.Context) -> None:
     """Elastic registration of 2D gray images along the Jacobian nullset."""
+    # numba's threading layer for the compiled kernels, before numba loads (the library
+    # leaves the choice to the program it runs in: jacreg.core.kernels.THREADING_LAYER)
+    os.environ.setdefault("NUMBA_THREADING_LAYER", THREADING_LAYER)
     ctx.with_resource(_warnings_as_lines())
 
 

@@ -211,18 +211,23 @@ def test_a_cold_cache_is_announced_once(monkeypatch):
 
     class Cold:
         @staticmethod
-        def cold():
-            return True
+        def cold(name):
+            return name == "rk4_kernel"
 
     monkeypatch.setattr(kernels, "_NOTICE_GIVEN", False)
-    with pytest.warns(JacregNotice, match="compiling jacreg's kernels"):
-        kernels._notice_if_cold(Cold)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        kernels._notice_if_cold(Cold)  # once per process
+        kernels._notice_if_cold(Cold, "evaluate_kernel")  # cached: nothing to say
+    with pytest.warns(JacregNotice, match="compiling jacreg's kernels"):
+        kernels._notice_if_cold(Cold, "rk4_kernel")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        kernels._notice_if_cold(Cold, "rk4_kernel")  # once per process
     from jacreg.core import _compiled
 
-    assert isinstance(_compiled.cold(), bool)
+    config, fields, nodes, positions, _ = _state("ngf")
+    evaluate(fields, nodes, positions, config)  # the kernel ran: it is in the cache now
+    assert _compiled.cold("evaluate_kernel") is False
 
 
 def test_threads_of_one_process_may_run_kernels_at_once():
@@ -306,3 +311,24 @@ def test_level_choice_scales_with_the_image():
     assert level_factor(64, (2048, 1024), levels) == 8  # the shorter side decides
     off = MultiscaleSettings(downsample=False)  # the thesis preset: always full size
     assert {level_factor(b, (2048, 2048), off) for b in schedule} == {1}
+
+
+def test_the_library_leaves_numbas_threading_layer_and_the_cli_chooses_it(monkeypatch, tmp_path):
+    """Importing the kernels changes nothing process-wide; ``jacreg`` sets the layer first."""
+    import os
+    import subprocess
+    import sys
+
+    from click.testing import CliRunner
+
+    from jacreg.cli import main
+
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_THREADING_LAYER"}
+    probe = ("import numba, jacreg.core._compiled; print(numba.config.THREADING_LAYER)")
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True,
+                         text=True, check=True).stdout.strip()
+    assert out == "default"
+    monkeypatch.delenv("NUMBA_THREADING_LAYER", raising=False)
+    result = CliRunner().invoke(main, ["run", str(tmp_path / "missing.yaml")])
+    assert result.exit_code == 2
+    assert os.environ["NUMBA_THREADING_LAYER"] == kernels.THREADING_LAYER

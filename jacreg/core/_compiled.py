@@ -5,20 +5,10 @@ from __future__ import annotations
 import math
 import os
 
-import numba
 import numpy as np
 from numba import njit, prange
 
 from .kernels import DETERMINANT, NGF, NORMALIZED_DETERMINANT  # noqa: F401 - used by the kernels
-
-#: numba's threading layer, unless ``NUMBA_THREADING_LAYER`` names one: ``workqueue``,
-#: whose threads sleep between kernels. With ``omp`` (numba's first choice) they spin,
-#: and a run under load took up to 1.4x the numpy path's time and 1.8x its CPU
-#: (:data:`jacreg.core.kernels.ENABLED_BY_DEFAULT`). It is chosen on the first parallel
-#: launch, so a process that has launched numba threads before keeps its layer.
-THREADING_LAYER = "workqueue"
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba.config.THREADING_LAYER = THREADING_LAYER
 
 # error_model numpy: a float division by zero gives inf/nan, as in numpy, instead of a
 # branch and a Python exception per division
@@ -290,16 +280,15 @@ def fold_check_kernel(positions, velocity, ok_upper, ok_lower, flip_upper, flip_
 KERNELS = (evaluate_kernel, rk4_kernel, neighbour_average_kernel, fold_check_kernel)
 
 
-def cold() -> bool:
-    """Whether a kernel has no up-to-date entry in numba's disk cache (its first call compiles).
+def cold(name: str) -> bool:
+    """Whether kernel ``name`` has no up-to-date entry in numba's disk cache (its call compiles).
 
-    Read from the cache's index files (numba's own layout; False where it cannot be
-    read): missing, or older than this source file.
+    Read from the cache's index file (numba's own layout; False where it cannot be
+    read): missing, or older than this source file. Per kernel, since a run compiles
+    only the kernels it uses.
     """
     try:
-        source = os.path.getmtime(__file__)
-        indexes = [kernel._cache._cache_file._index_path for kernel in KERNELS]
-        return any(not os.path.exists(path) or os.path.getmtime(path) < source
-                   for path in indexes)
-    except (AttributeError, OSError):
+        path = globals()[name]._cache._cache_file._index_path
+        return not os.path.exists(path) or os.path.getmtime(path) < os.path.getmtime(__file__)
+    except (AttributeError, KeyError, OSError):
         return False

@@ -117,26 +117,35 @@ def objective_code(objective) -> int:
         == "jacreg.core.objectives" else -1
 
 
+#: The threading layer ``jacreg run`` (and the bench, and the tests) choose for numba, as
+#: ``NUMBA_THREADING_LAYER`` before numba loads (:func:`jacreg.cli.main`): ``workqueue``,
+#: whose threads sleep between kernels. With ``omp`` they spin, and a run under load took up
+#: to 1.4x the numpy path's time and 1.8x its CPU (:data:`ENABLED_BY_DEFAULT`). The library
+#: does not choose for the process it runs in (a program's own numba functions share the
+#: layer, and ``workqueue`` ends a process on concurrent launches): there numba's default
+#: applies unless the environment names one.
+THREADING_LAYER = "workqueue"
+
 #: Serialises the kernel launches of several Python threads: numba's ``workqueue`` layer
-#: (the one :mod:`jacreg.core._compiled` selects) ends the process when two threads
+#: (the one ``jacreg run`` selects, :data:`THREADING_LAYER`) ends the process when two threads
 #: launch parallel kernels at once; each kernel uses both cores anyway.
 _LAUNCH = threading.Lock()
 #: Whether this process has said that it compiles the kernels (once per process).
 _NOTICE_GIVEN = False
 
 
-def _notice_if_cold(module) -> None:
-    """One :class:`~jacreg.errors.JacregNotice` when the kernels are not in numba's disk cache.
+def _notice_if_cold(module, name: str) -> None:
+    """One :class:`~jacreg.errors.JacregNotice` when kernel ``name`` is not in numba's cache.
 
-    A machine's first large run compiles the kernels it uses (about 13 s of CPU,
-    once; later runs load them in about 0.6 s): the user is told rather than left
-    waiting without a word.
+    A machine's first large run compiles the kernels it uses (about 13 s of CPU for
+    all of them, once; later runs load them in about 0.6 s): the user is told rather
+    than left waiting without a word. Once per process.
     """
     global _NOTICE_GIVEN
-    if _NOTICE_GIVEN or not module.cold():
+    if _NOTICE_GIVEN or not module.cold(name):
         return
     _NOTICE_GIVEN = True
-    warnings.warn("compiling jacreg's kernels for this machine (once, about 15 s; later runs "
+    warnings.warn("compiling jacreg's kernels for this machine (once, about 13 s; later runs "
                   "load them from numba's cache; JACREG_KERNELS=0 skips them)", JacregNotice,
                   stacklevel=3)
 
@@ -145,7 +154,7 @@ def _notice_if_cold(module) -> None:
 def _kernel(name: str):
     """The compiled kernel ``name``, wrapped so that only one thread launches at a time."""
     module = importlib.import_module("jacreg.core._compiled")
-    _notice_if_cold(module)
+    _notice_if_cold(module, name)
     compiled = getattr(module, name)
 
     @functools.wraps(compiled)
