@@ -2,7 +2,7 @@
 
 Run from the repository root (``make bench`` does)::
 
-    .venv/bin/python benchmarks/bench.py            # full run, ~10-15 min on 2 cores
+    .venv/bin/python benchmarks/bench.py            # full run, ~15 min on 2 cores
     .venv/bin/python benchmarks/bench.py --quick    # smoke run, about a minute
 
 Quality: every ground-truth pair of ``samples/manifest.json`` (all sizes unless ``--sizes``
@@ -308,7 +308,8 @@ def noisy_entries(entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
             and (e["pair"] in RECORD_PAIRS or e["source"] == "real")]
 
 
-def run_noisy(entries: list[dict[str, Any]], jobs: int) -> list[dict[str, Any]]:
+def run_noisy(entries: list[dict[str, Any]], jobs: int,
+              cap: int | None = None) -> list[dict[str, Any]]:
     """The noisy pairs (:mod:`noisy_pairs`) through their variants, in a pool of ``jobs``."""
     work = noisy_pairs.tasks(VARIANTS, noisy_entries(entries))
     work.sort(key=lambda t: -t[2]["size"])  # the long runs first
@@ -318,7 +319,8 @@ def run_noisy(entries: list[dict[str, Any]], jobs: int) -> list[dict[str, Any]]:
     with ProcessPoolExecutor(max_workers=jobs, mp_context=context,
                              initializer=_single_thread) as pool:
         futures = [pool.submit(noisy_pairs.noisy_run, *task,
-                               pairs[(task[2]["size"], task[2]["pair"])]) for task in work]
+                               pairs[(task[2]["size"], task[2]["pair"])], cap)
+                   for task in work]
         for done, future in enumerate(as_completed(futures), start=1):
             rows.append(future.result())
             if done % 50 == 0 or done == len(work):
@@ -1347,7 +1349,7 @@ def main(argv: list[str] | None = None) -> None:
         data[key] = summarise([r for r in data["rows"] if (r["size"], r["pair"]) in chosen],
                               settings.quality_sizes)
     write_csv(csv_path, data["rows"])
-    data["noisy_rows"] = run_noisy(data["entries"], args.jobs)
+    data["noisy_rows"] = run_noisy(data["entries"], args.jobs, settings.quality_cap)
     data["noisy_summary"] = noisy_pairs.summary(data["noisy_rows"], settings.quality_sizes)
     data["speed"], data["sources"] = run_speed(settings)
     data["compare_size"] = settings.compare_size

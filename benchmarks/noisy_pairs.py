@@ -37,9 +37,8 @@ BORDER = 0.1
 
 def noisy(image: np.ndarray, level: float, seed: str) -> np.ndarray:
     """``image`` (8-bit or [0, 1]) on [0, 1] with Gaussian noise of ``level``, clipped."""
-    image = np.asarray(image, np.float32)
-    if image.max() > 1.5:
-        image = image / np.float32(255.0)
+    scale = np.float32(255.0) if np.asarray(image).dtype == np.uint8 else np.float32(1.0)
+    image = np.asarray(image, np.float32) / scale
     rng = np.random.default_rng(zlib.crc32(seed.encode()))
     return np.clip(image + rng.normal(0.0, level, image.shape), 0.0, 1.0).astype(np.float32)
 
@@ -52,7 +51,8 @@ def interior_mean(values: np.ndarray) -> float:
 
 
 def noisy_run(variant: str, overrides: dict[str, Any], entry: dict[str, Any], level: float,
-              still: bool, pair: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict[str, Any]:
+              still: bool, pair: tuple[np.ndarray, np.ndarray, np.ndarray],
+              cap: int | None = None) -> dict[str, Any]:
     """One noisy pair through one variant: a row of the noisy-pairs table.
 
     ``pair`` is the sample's ``(reference, matching, field)``; with ``still`` the
@@ -69,6 +69,8 @@ def noisy_run(variant: str, overrides: dict[str, Any], entry: dict[str, Any], le
     matching = noisy(ref if still else mat, level, name + "/matching")
     started = time.perf_counter()
     try:
+        if cap is not None and overrides.get("method", "jacobian") == "jacobian":
+            overrides = {"stop.max_iterations": cap, **overrides}  # the bench's --quick cap
         result = jacreg.register(reference, matching, overrides,
                                  ground_truth=None if still else truth)
     except Exception as exc:  # noqa: BLE001 - recorded in the row

@@ -319,15 +319,19 @@ def flattened(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def config_changes(given: RunConfig, used: RunConfig) -> list[str]:
-    """The keys whose values differ between two configs, as ``key: old -> new`` lines.
+def changed_keys(given: dict[str, Any], used: dict[str, Any]) -> list[str]:
+    """The keys whose values differ between two nested config dicts, as ``key: old -> new``.
 
-    What ``optimize.similarity: auto`` (or anything else that settles a config for
-    a pair) changed, in the order of the schema.
+    In the order of ``used`` (the schema's, for dumped configs).
     """
-    before, after = flattened(to_dict(given)), flattened(to_dict(used))
+    before, after = flattened(given), flattened(used)
     return [f"{key}: {before.get(key)} -> {value}" for key, value in after.items()
             if before.get(key) != value]
+
+
+def config_changes(given: RunConfig, used: RunConfig) -> list[str]:
+    """:func:`changed_keys` of two configs: what ``auto`` settings changed for a pair."""
+    return changed_keys(to_dict(given), to_dict(used))
 
 
 def blur_schedule(config: RunConfig) -> list[int]:

@@ -104,9 +104,10 @@ class Registration:
         The pre-alignment model the guard kept (:func:`jacreg.core.prealign.guarded_estimate`):
         ``"none"`` when nothing was kept or nothing was asked for.
     config_used : RunConfig, optional
-        The config as it ran, where it differs from ``config``: ``optimize.similarity:
-        auto`` replaced by what it chose for the pair (the similarity term and, on a
-        pair of two contrasts, the keys and blur count it sets). None: ``config`` ran as given.
+        The config as it ran, every ``auto`` decided: ``optimize.similarity`` (the term
+        and, on a pair of two contrasts, the keys and blur count it sets),
+        ``optimize.step_scale`` (by the mode) and ``prealign`` (the model the guard
+        kept). None where a method decides nothing (a baseline without pre-alignment).
     """
 
     config: RunConfig

@@ -11,6 +11,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .core.kernels import MIN_NODES
+
 ApplyTo = Literal["both", "reference", "matching", "none"]
 Mode = Literal["global", "local-rigid", "local-non-rigid"]
 Method = Literal["jacobian", "opencv-dis", "opencv-farneback", "simpleitk-demons",
@@ -225,7 +227,7 @@ class OptimizeConfig(_Section):
     compiled: bool = Field(
         True,
         description="Run the iteration's compiled kernels (numba, both cores) on meshes of "
-        "2^17 nodes or more where they apply (the same results to float32 rounding); off: "
+        f"{MIN_NODES} nodes or more where they apply (the same results to float32 rounding); off: "
         "the numpy path everywhere; off in the thesis preset (JACREG_KERNELS=0 turns them "
         "off for every run).",
     )

@@ -35,7 +35,7 @@ def test_the_setting_has_no_intensity_term_and_valid_keys():
 
 
 @pytest.mark.slow
-def test_the_cost_alone_beats_the_plain_intensity_off_defaults_on_a_rotation():
+def test_the_cost_alone_beats_the_former_unit_step_defaults_without_intensity_term():
     """32 px phantom rotated by 10 degrees: well below not moving, and below the old row's.
 
     Measured 0.068 against the old defaults (unit steps of 0.25 px) with the weight set

@@ -314,3 +314,25 @@ def test_diverged_points_are_one_line_and_a_summary_column(tmp_path, monkeypatch
                      f"not moving (diverged in summary.csv), e.g. {lines[0].rsplit(' ', 1)[1]}"]
     assert [row["diverged"] for row in read_summary(tmp_path / "out")] == ["True", "True"]
     assert (tmp_path / "out" / "index.html").is_file()
+
+
+def test_sweep_workers_share_the_cores_between_their_kernel_threads(monkeypatch):
+    import os
+
+    from jacreg.sweep.execution import _ignore_sigint, kernel_threads
+
+    cores = len(os.sched_getaffinity(0))
+    for jobs in (1, 2, 3, 8):
+        threads = kernel_threads(jobs)
+        assert threads >= 1 and (threads * jobs <= cores or threads == 1)
+    assert kernel_threads(1) == cores
+    monkeypatch.delenv("NUMBA_NUM_THREADS", raising=False)
+    import signal
+
+    previous = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        _ignore_sigint(3)
+        assert os.environ["NUMBA_NUM_THREADS"] == "3"
+    finally:
+        signal.signal(signal.SIGINT, previous[0])
+        signal.signal(signal.SIGTERM, previous[1])

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import yaml
 
-from ..config import flattened
+from ..config import changed_keys
 from ..outputs import write_text_atomic
 from .page import (
     _WIDE,
@@ -287,9 +287,7 @@ def _auto_choices(config: dict[str, Any], used_path: Path) -> str:
         used = None
     if not isinstance(used, dict) or not config:
         return _pre(None, "config_used.yaml is missing or unreadable (a run of an older jacreg).")
-    before, after = flattened(config), flattened(used)
-    changes = [f"{key}: {before.get(key)} -> {value}" for key, value in after.items()
-               if before.get(key) != value]
+    changes = changed_keys(config, used)
     return _pre("\n".join(changes) if changes else "nothing: the config ran as given "
                 "(config_used.yaml equals config.yaml)", "")
 

@@ -114,10 +114,26 @@ def _serial(tasks: Sequence[_Task]) -> Iterator[tuple[_Task, dict[str, Any]]]:
         yield task, run_point(task.config, task.folder)
 
 
-def _ignore_sigint() -> None:
-    """Worker initializer: Ctrl-C and SIGTERM are the parent's to handle (it kills workers)."""
+def _ignore_sigint(threads: int | None = None) -> None:
+    """Worker initializer: Ctrl-C and SIGTERM are the parent's to handle (it kills workers).
+
+    ``threads``: the compiled kernels' threads in this worker (``NUMBA_NUM_THREADS``,
+    before numba loads, unless the environment sets it), so that ``jobs`` workers share
+    the cores instead of each starting a thread per core.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if threads is not None:
+        os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))
+
+
+def kernel_threads(jobs: int) -> int:
+    """Kernel threads per worker of a pool of ``jobs``: the usable cores shared, at least 1."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on every platform
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, jobs))
 
 
 def _mp_context():
@@ -141,7 +157,8 @@ def _stop_pool(executor: ProcessPoolExecutor) -> None:
 
 def _pool(tasks: Sequence[_Task], jobs: int) -> Iterator[tuple[_Task, dict[str, Any]]]:
     executor = ProcessPoolExecutor(max_workers=jobs, mp_context=_mp_context(),
-                                   initializer=_ignore_sigint)
+                                   initializer=_ignore_sigint,
+                                   initargs=(kernel_threads(jobs),))
     complete = False
     try:
         futures = {executor.submit(run_point, t.config, t.folder): t for t in tasks}
