@@ -49,7 +49,7 @@ import noisy_pairs  # beside this script (its folder is on sys.path when it runs
 import numpy as np
 
 import jacreg
-from jacreg.core.kernels import THREADING_LAYER
+from jacreg.core.kernels import ENABLED_BY_DEFAULT, THREADING_LAYER
 from jacreg.core.modality import GRADIENT_STRUCTURE_ALONE, GRADIENT_STRUCTURE_BLUR
 from jacreg.methods import as_config
 
@@ -980,14 +980,24 @@ def _whole_command(data):
 
 
 def _warm_startup(data):
-    """Import plus kernel loading (a warm process's first kernel run minus its second)."""
+    """A default run's start-up: the import, plus kernel loading where the kernels are on.
+
+    Kernel loading is a warm process's first kernel run minus its second; with the
+    kernels off by default (:data:`jacreg.core.kernels.ENABLED_BY_DEFAULT`) a default
+    run loads none, and the opt-in figure is stated beside it.
+    """
     times = data.get("startup")
     if not times or "kernel loading, warm" not in times:
         return None
     loading = times["kernel loading, warm"]
-    value = times["import jacreg"] + loading
-    return value, (f"{value:.2f} s (import {times['import jacreg']:.2f} s + kernel loading "
-                   f"{loading:.2f} s; cold run {times['kernel run, cold']:.1f} s)")
+    imported = times["import jacreg"]
+    if ENABLED_BY_DEFAULT:
+        value = imported + loading
+        return value, (f"{value:.2f} s (import {imported:.2f} s + kernel loading "
+                       f"{loading:.2f} s; cold run {times['kernel run, cold']:.1f} s)")
+    return imported, (f"{imported:.2f} s (import; the kernels are off by default: with "
+                      f"JACREG_KERNELS=1 +{loading:.2f} s loading, "
+                      f"{times['kernel run, cold']:.1f} s for a cold run)")
 
 
 #: The thresholds are issue 13's (node-updates, demons' time at every size, start-up) and

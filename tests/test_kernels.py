@@ -187,7 +187,8 @@ def test_optimize_compiled_off_keeps_a_run_on_the_numpy_path(monkeypatch, smooth
 
     ref, mat = smooth_pair
     overrides = {"multiscale.enabled": False, "stop.max_iterations": 3}
-    monkeypatch.delenv("JACREG_KERNELS")
+    # JACREG_KERNELS=1 (the fixture): asked for, and optimize.compiled: false still wins,
+    # in every evaluation of the run (the end-of-run totals too)
     launched = _launched(monkeypatch)
     on = jacreg.register(ref, mat, overrides).field
     assert {"evaluate_kernel", "rk4_kernel", "neighbour_average_kernel"} <= set(launched)

@@ -55,15 +55,18 @@ MIN_NODES = 1 << 17
 
 
 #: Whether the kernels run when ``JACREG_KERNELS`` is not set (and the run's
-#: ``optimize.compiled`` permits them, :func:`permitted`). On since numba's ``workqueue``
-#: threading layer (:mod:`jacreg.core._compiled`): with the default ``omp`` layer the
-#: threads spin between calls, so under load a run took 1.15-1.4x the numpy path's time
-#: and 1.3-1.8x its CPU; with ``workqueue`` (A/B in alternating processes, load 3.7-4.7 on
-#: 2 cores) 0.98x the numpy path's time at 256 px and 0.85x at 512 px, at the same CPU
-#: time, the same EPE ratios (0.0129 / 0.0128, 0.0064 both). The thesis preset pins the
-#: numpy path (``optimize.compiled: false``): its long chaotic runs at 256 px drift apart
-#: with the kernels' float32 operation order.
-ENABLED_BY_DEFAULT = True
+#: ``optimize.compiled`` permits them, :func:`permitted`). Off: they do not pay for a run in
+#: a fresh process. On numba's ``workqueue`` layer (:data:`THREADING_LAYER`) they took 0.92x
+#: the numpy path's time at 512 px and 0.98x at 1024 px inside a warm process (load about
+#: 1), but a fresh process pays about 0.5-0.8 s to load them from numba's cache, so one
+#: ``jacreg.register`` of a 512 px or 1024 px pair in a fresh process took the same time
+#: either way (4.16 against 4.12 s, 9.6 against 9.7 s, medians of alternating runs), and a
+#: machine's first large run compiles them for about 14 s. ``JACREG_KERNELS=1`` turns them
+#: on (worth it for many large pairs in one process: ``jacreg batch``, a notebook). With
+#: the ``omp`` layer the threads spin between calls, and under load a run took 1.15-1.4x the
+#: numpy path's time. The thesis preset pins the numpy path (``optimize.compiled: false``):
+#: its long chaotic runs drift apart with the kernels' float32 operation order.
+ENABLED_BY_DEFAULT = False
 
 #: Whether the run in this context permits the kernels (``optimize.compiled``; see
 #: :func:`permitted`); None outside a run.
