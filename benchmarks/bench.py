@@ -39,7 +39,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -282,21 +282,31 @@ def quality_run(variant: str, overrides: dict[str, Any], entry: dict[str, Any],
     return row
 
 
-def run_quality(entries: list[dict[str, Any]], cap: int | None, jobs: int) -> list[dict]:
-    """Every (variant, sample) through :func:`quality_run` in a pool of ``jobs`` workers."""
-    tasks = [(name, overrides, entry) for name, overrides in VARIANTS.items() for entry in entries]
-    tasks.sort(key=lambda t: -t[2]["size"])  # the long runs first
-    rows = []
+def in_pool(function: Callable, calls: list[tuple], jobs: int) -> Iterator[dict[str, Any]]:
+    """``function(*call)`` for every call in a pool of ``jobs`` single-threaded workers.
+
+    The calls run the longest first (their third item is a manifest entry: the
+    largest size first); the rows come back as they finish.
+    """
+    calls = sorted(calls, key=lambda call: -call[2]["size"])
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=jobs, mp_context=context,
                              initializer=_single_thread) as pool:
-        futures = [pool.submit(quality_run, *task, cap) for task in tasks]
-        for done, future in enumerate(as_completed(futures), start=1):
-            row = future.result()
-            rows.append(row)
-            figure = row["error"] or f"EPE ratio {_fmt(row['epe_ratio'])}"
-            log(f"[{done}/{len(tasks)}] {row['variant']} {row['size']}/{row['pair']}: {figure}"
-                f" ({_fmt(row['wall_time_s'], 1)} s)")
+        futures = [pool.submit(function, *call) for call in calls]
+        for future in as_completed(futures):
+            yield future.result()
+
+
+def run_quality(entries: list[dict[str, Any]], cap: int | None, jobs: int) -> list[dict]:
+    """Every (variant, sample) through :func:`quality_run` in a pool of ``jobs`` workers."""
+    calls = [(name, overrides, entry, cap) for name, overrides in VARIANTS.items()
+             for entry in entries]
+    rows = []
+    for done, row in enumerate(in_pool(quality_run, calls, jobs), start=1):
+        rows.append(row)
+        figure = row["error"] or f"EPE ratio {_fmt(row['epe_ratio'])}"
+        log(f"[{done}/{len(calls)}] {row['variant']} {row['size']}/{row['pair']}: {figure}"
+            f" ({_fmt(row['wall_time_s'], 1)} s)")
     order = {name: i for i, name in enumerate(VARIANTS)}
     rows.sort(key=lambda r: (order[r["variant"]], r["size"], r["pair"]))
     return rows
@@ -311,20 +321,16 @@ def noisy_entries(entries: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def run_noisy(entries: list[dict[str, Any]], jobs: int,
               cap: int | None = None) -> list[dict[str, Any]]:
     """The noisy pairs (:mod:`noisy_pairs`) through their variants, in a pool of ``jobs``."""
-    work = noisy_pairs.tasks(VARIANTS, noisy_entries(entries))
-    work.sort(key=lambda t: -t[2]["size"])  # the long runs first
     pairs = {(e["size"], e["pair"]): load_sample(e) for e in noisy_entries(entries)}
+    calls = [(name, with_cap(overrides, cap), entry, level, still,
+              pairs[(entry["size"], entry["pair"])])
+             for name, overrides, entry, level, still in noisy_pairs.tasks(
+                 VARIANTS, noisy_entries(entries))]
     rows = []
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=context,
-                             initializer=_single_thread) as pool:
-        futures = [pool.submit(noisy_pairs.noisy_run, *task,
-                               pairs[(task[2]["size"], task[2]["pair"])], cap)
-                   for task in work]
-        for done, future in enumerate(as_completed(futures), start=1):
-            rows.append(future.result())
-            if done % 50 == 0 or done == len(work):
-                log(f"noisy pairs: {done}/{len(work)}")
+    for done, row in enumerate(in_pool(noisy_pairs.noisy_run, calls, jobs), start=1):
+        rows.append(row)
+        if done % 50 == 0 or done == len(calls):
+            log(f"noisy pairs: {done}/{len(calls)}")
     return rows
 
 

@@ -51,8 +51,7 @@ def interior_mean(values: np.ndarray) -> float:
 
 
 def noisy_run(variant: str, overrides: dict[str, Any], entry: dict[str, Any], level: float,
-              still: bool, pair: tuple[np.ndarray, np.ndarray, np.ndarray],
-              cap: int | None = None) -> dict[str, Any]:
+              still: bool, pair: tuple[np.ndarray, np.ndarray, np.ndarray]) -> dict[str, Any]:
     """One noisy pair through one variant: a row of the noisy-pairs table.
 
     ``pair`` is the sample's ``(reference, matching, field)``; with ``still`` the
@@ -69,8 +68,6 @@ def noisy_run(variant: str, overrides: dict[str, Any], entry: dict[str, Any], le
     matching = noisy(ref if still else mat, level, name + "/matching")
     started = time.perf_counter()
     try:
-        if cap is not None and overrides.get("method", "jacobian") == "jacobian":
-            overrides = {"stop.max_iterations": cap, **overrides}  # the bench's --quick cap
         result = jacreg.register(reference, matching, overrides,
                                  ground_truth=None if still else truth)
     except Exception as exc:  # noqa: BLE001 - recorded in the row

@@ -226,10 +226,10 @@ class OptimizeConfig(_Section):
     )
     compiled: bool = Field(
         True,
-        description="Run the iteration's compiled kernels (numba, both cores) on meshes of "
-        f"{MIN_NODES} nodes or more where they apply (the same results to float32 rounding); off: "
-        "the numpy path everywhere; off in the thesis preset (JACREG_KERNELS=0 turns them "
-        "off for every run).",
+        description="Permit the iteration's compiled kernels (numba, both cores; opt-in: they "
+        f"run with JACREG_KERNELS=1) on meshes of {MIN_NODES} nodes or more where they apply "
+        "(the same results to float32 rounding); off: the numpy path everywhere, whatever "
+        "JACREG_KERNELS says; off in the thesis preset.",
     )
 
 

@@ -23,6 +23,7 @@ a cycle that runs to ``stop.max_iterations`` is the upper bound given too.
 
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass
 
@@ -134,3 +135,11 @@ def warn_if_slow(shape: tuple[int, int], config: RunConfig,
         JacregNotice, stacklevel=2,
     )
     return estimate
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity; the CPU count where not known)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not on every platform
+        return os.cpu_count() or 1

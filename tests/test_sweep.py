@@ -319,7 +319,7 @@ def test_diverged_points_are_one_line_and_a_summary_column(tmp_path, monkeypatch
 def test_sweep_workers_share_the_cores_between_their_kernel_threads(monkeypatch):
     import os
 
-    from jacreg.sweep.execution import _ignore_sigint, kernel_threads
+    from jacreg.sweep.execution import _start_worker, kernel_threads
 
     cores = len(os.sched_getaffinity(0))
     for jobs in (1, 2, 3, 8):
@@ -331,7 +331,7 @@ def test_sweep_workers_share_the_cores_between_their_kernel_threads(monkeypatch)
 
     previous = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
-        _ignore_sigint(3)
+        _start_worker(3)
         assert os.environ["NUMBA_NUM_THREADS"] == "3"
     finally:
         signal.signal(signal.SIGINT, previous[0])

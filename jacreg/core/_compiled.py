@@ -276,10 +276,6 @@ def fold_check_kernel(positions, velocity, ok_upper, ok_lower, flip_upper, flip_
             flip_lower[i, j] = low and _cross(ax2, ay2, cx2, cy2, ex2, ey2) <= 0
 
 
-#: The kernels, for :func:`cold`.
-KERNELS = (evaluate_kernel, rk4_kernel, neighbour_average_kernel, fold_check_kernel)
-
-
 def cold(name: str) -> bool:
     """Whether kernel ``name`` has no up-to-date entry in numba's disk cache (its call compiles).
 

@@ -43,6 +43,7 @@ import warnings
 from pathlib import Path
 
 from ..result import Registration
+from ..sizing import usable_cores
 
 #: Images with fewer pixels than this draw their pictures in the main process: the
 #: registration is too short to hide the worker's start (about a second of CPU).
@@ -120,10 +121,7 @@ def core_free() -> bool:
     drawing compete with the registration and with each other, and the whole command
     took longer than drawing in one process (measured at a load of 3.7 on 2 cores).
     """
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cores = os.cpu_count() or 1
+    cores = usable_cores()
     busy = busy_cores()
     if busy is None:
         try:

@@ -21,6 +21,7 @@ import yaml
 from ..config import RunConfig
 from ..errors import JacregError, JacregNotice, JacregWarning, MissingExtraError, UsageError
 from ..run import run_experiment
+from ..sizing import usable_cores
 from .spec import GridPoint
 
 
@@ -114,7 +115,7 @@ def _serial(tasks: Sequence[_Task]) -> Iterator[tuple[_Task, dict[str, Any]]]:
         yield task, run_point(task.config, task.folder)
 
 
-def _ignore_sigint(threads: int | None = None) -> None:
+def _start_worker(threads: int | None = None) -> None:
     """Worker initializer: Ctrl-C and SIGTERM are the parent's to handle (it kills workers).
 
     ``threads``: the compiled kernels' threads in this worker (``NUMBA_NUM_THREADS``,
@@ -129,11 +130,7 @@ def _ignore_sigint(threads: int | None = None) -> None:
 
 def kernel_threads(jobs: int) -> int:
     """Kernel threads per worker of a pool of ``jobs``: the usable cores shared, at least 1."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on every platform
-        cores = os.cpu_count() or 1
-    return max(1, cores // max(1, jobs))
+    return max(1, usable_cores() // max(1, jobs))
 
 
 def _mp_context():
@@ -157,7 +154,7 @@ def _stop_pool(executor: ProcessPoolExecutor) -> None:
 
 def _pool(tasks: Sequence[_Task], jobs: int) -> Iterator[tuple[_Task, dict[str, Any]]]:
     executor = ProcessPoolExecutor(max_workers=jobs, mp_context=_mp_context(),
-                                   initializer=_ignore_sigint,
+                                   initializer=_start_worker,
                                    initargs=(kernel_threads(jobs),))
     complete = False
     try:
@@ -213,15 +210,8 @@ def _dask(tasks: Sequence[_Task], client) -> Iterator[tuple[_Task, dict[str, Any
             client.cancel(list(futures))
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def _runner(tasks: Sequence[_Task], jobs: int | None, client) -> Iterator:
     if client is not None:
         return _dask(tasks, client)
-    jobs = min(jobs or _cores(), len(tasks))
+    jobs = min(jobs or usable_cores(), len(tasks))
     return _pool(tasks, jobs) if jobs > 1 else _serial(tasks)
