@@ -295,14 +295,23 @@ QUIET_CYCLES = 1
 QUIET_LEVEL_CYCLES = 1
 
 
+#: The stop reasons of a quiet cycle: no net motion, and converged (a mean step under
+#: ``stop.tol``), which percentile steps reach within a few iterations on small pairs. Counting
+#: ``converged`` too: ``make run`` (32 px) 70 -> 23 iterations, 13 -> 2 cycles run, NCC 0.976
+#: both, EPE ratio 0.0347 -> 0.0328; record pairs 0.0864 -> 0.0862, real 0.0714 and multi
+#: 0.3670 unchanged; the 256 and 512 px scaling pairs unchanged (their cycles end by net motion).
+QUIET_REASONS = ("no-net-motion", "converged")
+
+
 def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int,
                 levels: bool = False) -> bool:
-    """Whether a cycle ended quiet: by ``no-net-motion`` within ``skip_quiet`` iterations.
+    """Whether a cycle ended quiet: by a :data:`QUIET_REASONS` stop within ``skip_quiet`` steps.
 
     Such a cycle's nodes stepped back and forth in place from its first checks on
-    (``stop.net_tol``): the next cycles, a few blur passes sharper, start where it
-    ended and, on a default run, end the same way after as few iterations, each
-    costing a preprocessing and evaluation for no motion. After
+    (``stop.net_tol``), or hardly moved at all (``stop.tol``): the next cycles, a
+    few blur passes sharper, start where it ended and, on a default run, end the
+    same way after as few iterations, each costing a preprocessing and evaluation
+    for no motion. After
     :data:`QUIET_CYCLES` of them in a row at full size, :data:`QUIET_LEVEL_CYCLES`
     on a downsampled level, the schedule skips ahead (:func:`skip_ahead`;
     ``multiscale.skip_quiet``; 0 = never). Only full-size
@@ -315,7 +324,7 @@ def quiet_cycle(cycle: CycleResult, factor: int, skip_quiet: int,
     if skip_quiet <= 0 or not (factor == 1 or levels):
         return False
     limit = skip_quiet if factor == 1 else skip_quiet + NET_WINDOW
-    return cycle.stop_reason == "no-net-motion" and cycle.iterations <= limit
+    return cycle.stop_reason in QUIET_REASONS and cycle.iterations <= limit
 
 
 def skip_ahead(quiet_level: int | None, factor: int) -> bool:

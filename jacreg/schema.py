@@ -76,8 +76,8 @@ class MultiscaleConfig(_Section):
     )
     skip_quiet: int = Field(
         12, ge=0, le=1_000_000,
-        description="A full-size cycle that stops by stop.net_tol within this many iterations "
-        "is quiet; after one quiet cycle the schedule skips to its last cycle (the "
+        description="A full-size cycle that stops by stop.net_tol or stop.tol within this many "
+        "iterations is quiet; after one quiet cycle the schedule skips to its last cycle (the "
         "skipped blurs listed in metrics.json's cycles as skipped_blurs; 0 = off).",
     )
     skip_quiet_levels: bool = Field(

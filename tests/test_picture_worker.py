@@ -112,15 +112,29 @@ def test_no_worker_where_no_process_can_start(monkeypatch):
     assert worker_module.start_workers(1) == []  # and the pictures are drawn in-process
 
 
-def test_two_parts_share_the_pictures_without_overlap():
-    from jacreg.report.pictures import in_part, picture_jobs
+def test_two_parts_share_the_pictures_without_overlap_and_by_cost():
+    from jacreg.report.pictures import PICTURE_COST, parts_of, picture_jobs
 
     names = [names for names, _ in picture_jobs(synthetic_result(16))]
-    first = [n for n in names if in_part(n, 0, 2)]
-    second = [n for n in names if in_part(n, 1, 2)]
-    assert first == [("csp.png",)]
-    assert sorted(first + second) == sorted(names)
-    assert all(in_part(n, 0, 1) for n in names)
+    owners = parts_of(names, 2)
+    assert sorted(set(owners)) == [0, 1]
+    assert parts_of(names, 1) == [0] * len(names)
+    shares = list(zip(names, owners, strict=True))
+    cost = [sum(PICTURE_COST.get(n[0], 0.25) for n, o in shares if o == part) for part in (0, 1)]
+    # the two costliest go to different parts, and the parts end within one cheap job
+    csp, sad = names.index(("csp.png",)), names.index(("sad.png",))
+    assert owners[csp] != owners[sad]
+    assert abs(cost[0] - cost[1]) <= max(PICTURE_COST.values()) / 2
+    assert parts_of(names, 2) == owners  # both processes compute the same shares
+
+
+def test_greedy_shares_put_each_job_on_the_least_loaded_part():
+    from jacreg.report.pictures import parts_of
+
+    jobs = [("csp.png",), ("grid.png",), ("sad.png",), ("field.png",)]
+    # costs 1.23, 0.22, 0.96, 0.24: csp -> 0, sad -> 1, field -> 1, grid -> 1
+    assert parts_of(jobs, 2) == [0, 1, 1, 1]
+    assert parts_of([], 2) == []
 
 
 def test_the_worker_is_sent_only_what_the_pictures_draw(tmp_path):

@@ -62,8 +62,11 @@ def test_a_cycle_is_quiet_only_at_full_size_by_net_motion_and_soon(smooth_pair):
     assert not quiet_cycle(cycle, 1, 2)  # stopped later than skip_quiet
     assert not quiet_cycle(cycle, 2, 12)  # a downsampled cycle
     assert not quiet_cycle(cycle, 1, 0)  # off
-    cycle.stop_reason = "sad-oscillation"
-    assert not quiet_cycle(cycle, 1, 12)
+    cycle.stop_reason = "converged"  # hardly moving at all is quiet too
+    assert quiet_cycle(cycle, 1, 12) and not quiet_cycle(cycle, 1, 2)
+    for reason in ("sad-oscillation", "stalled", "max-iterations"):
+        cycle.stop_reason = reason
+        assert not quiet_cycle(cycle, 1, 12)
 
 
 def test_the_thesis_preset_pins_the_skip_off():

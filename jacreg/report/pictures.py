@@ -30,16 +30,31 @@ from .mesh import plot_grid, plot_regions, plot_sign_classes, snapshot_frames, w
 BASIC_PICTURES = ("difference_before.png", "difference.png", "grid.png", "sad.png")
 #: A picture that failed: its file names and ``"ErrorType: message"``.
 Failure = tuple[tuple[str, ...], str]
-#: Pictures that are a part of their own when the pictures are drawn in two parts (by two
-#: workers): ``csp.png`` costs about as much as all the others together.
-OWN_PART = frozenset({"csp.png"})
+#: What each picture costs to draw, relative (CPU seconds of each job on the 256 px scaling pair
+#: with all pictures, best of two draws under load; ``snapshots.png`` estimated): how
+#: :func:`parts_of` shares the pictures between two processes. Unlisted pictures count 0.25.
+PICTURE_COST = {
+    "csp.png": 1.23, "sad.png": 0.96, "jacobian.png": 0.30, "difference_before.png": 0.28,
+    "field.png": 0.24, "map_jacobian.png": 0.24, "difference.png": 0.23, "grid.png": 0.22,
+    "regions.png": 0.08, "checkerboard.png": 0.01, "snapshots.png": 1.0,
+}
 
 
-def in_part(names: tuple[str, ...], part: int, parts: int) -> bool:
-    """Whether the job drawing ``names`` belongs to ``part`` of ``parts`` (1 or 2)."""
-    if parts == 1:
-        return True
-    return (names[0] in OWN_PART) == (part == 0)
+def parts_of(jobs: list[tuple[str, ...]], parts: int) -> list[int]:
+    """The part (``0 .. parts - 1``) that draws each job, given by its file names.
+
+    The costliest job first (:data:`PICTURE_COST`), each to the part with the least
+    cost so far (ties: the lower part), so that two processes finish at about the
+    same time. Deterministic: both processes compute the same shares.
+    """
+    load = [0.0] * max(1, parts)
+    owner = [0] * len(jobs)
+    costs = [PICTURE_COST.get(names[0], 0.25) for names in jobs]
+    for index in sorted(range(len(jobs)), key=lambda i: (-costs[i], i)):
+        part = min(range(len(load)), key=lambda p: (load[p], p))
+        owner[index] = part
+        load[part] += costs[index]
+    return owner
 
 
 def picture_jobs(result: Registration) -> list[tuple[tuple[str, ...], Callable]]:
@@ -113,14 +128,17 @@ def _plot_jacobian(path: Path, result: Registration) -> None:
 
 
 def _plot_csp(path: Path, result: Registration) -> None:
-    """``csp.png`` of the preprocessed pair, averaged down to at most 256 px per side.
+    """``csp.png`` of the preprocessed pair, averaged down to at most 128 px per side.
 
     The scatterplot splats two triangles per pixel cell; at full size a 2048 px
-    pair needs gigabytes (and minutes) for a picture of 256 x 256 bins.
+    pair needs gigabytes (and minutes) for a picture of 256 x 256 bins. At 128 px
+    rather than 256 the picture costs half the CPU time (3.5 -> 1.7 s on the 256 px
+    scaling pair, under load) and the feature lines of a textured image (94 000
+    segments at 256 px, 23 000 at 128) are told apart instead of covering the panels.
     """
     from .csp import plot_csp
 
-    scale = min(1.0, 256 / max(result.reference_pre.shape))
+    scale = min(1.0, 128 / max(result.reference_pre.shape))
     plot_csp(path, display_image(result.reference_pre, scale),
              display_image(result.matching_pre, scale))
 
@@ -129,7 +147,7 @@ def draw_pictures(folder: Path, result: Registration, part: int = 0,
                   parts: int = 1) -> list[Failure]:
     """Draw the optional pictures ``output.pictures`` asks for; return the ones that failed.
 
-    ``part`` of ``parts`` (:func:`in_part`) draws only its share, for one of two workers.
+    ``part`` of ``parts`` (:func:`parts_of`) draws only its share, for one of two workers.
 
     Every picture is drawn in its own guard: one that fails (a ``MemoryError``,
     any error of matplotlib or OpenCV) has its partial files removed and is
@@ -140,9 +158,11 @@ def draw_pictures(folder: Path, result: Registration, part: int = 0,
     if choice == "none":
         return []
     failures: list[Failure] = []
-    for names, draw in picture_jobs(result):
-        if (choice == "basic" and names[0] not in BASIC_PICTURES) or not in_part(
-                names, part, parts):
+    jobs = [(names, draw) for names, draw in picture_jobs(result)
+            if choice != "basic" or names[0] in BASIC_PICTURES]
+    owners = parts_of([names for names, _ in jobs], parts)
+    for (names, draw), owner in zip(jobs, owners, strict=True):
+        if owner != part:
             continue
         try:
             draw(folder)

@@ -11,9 +11,9 @@ draws the pictures into the same staging folder; it then waits for the reply
 (the failed pictures and the warnings, pickled, on the worker's stdout) and
 finishes the folder (:func:`jacreg.report.folder.write_result`).
 
-For all the pictures of the Jacobian method the worker draws in two parts on
-the two cores (:func:`jacreg.report.pictures.in_part`: ``csp.png``, which
-costs about as much as all the others, and the rest): it forks itself once
+For all the pictures (``output.pictures: all``) the worker draws in two parts on
+the two cores, shared by their measured cost (:func:`jacreg.report.pictures.parts_of`):
+it forks itself once
 the job has come, warmed up, with one thread only (its BLAS and OpenCV are
 kept single-threaded, and it forks only if ``/proc`` shows a single thread),
 so the second part costs no second start. A part whose process dies is drawn
@@ -298,8 +298,8 @@ def _draw(folder: Path, result: Registration) -> tuple[list, list]:
 
     with warnings.catch_warnings(record=True) as records:
         warnings.simplefilter("always")
-        two = (result.config.output.pictures == "all" and result.decomposition_first is not None
-               and hasattr(os, "fork") and _single_threaded())
+        two = (result.config.output.pictures == "all" and hasattr(os, "fork")
+               and _single_threaded())
         if not two:
             failures = draw_pictures(folder, result)
         else:
