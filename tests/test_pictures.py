@@ -324,3 +324,18 @@ def test_mesh_frames_reuse_one_figure_without_leftovers():
     alone = mesh.mesh_frames(reference, [("b", moved)])
     np.testing.assert_array_equal(both[1], alone[0])
     assert np.abs(both[0].astype(int) - both[1].astype(int)).sum() > 0
+
+
+def test_the_scatterplot_is_drawn_from_the_pair_averaged_down_to_128_px(tmp_path, monkeypatch):
+    import jacreg.report.csp as csp
+    from jacreg.report.pictures import _plot_csp
+
+    drawn = {}
+    monkeypatch.setattr(csp, "plot_csp", lambda path, ref, mat: drawn.update(ref=ref, mat=mat))
+    result = synthetic_result(300)
+    _plot_csp(tmp_path / "csp.png", result)
+    assert drawn["ref"].shape == drawn["mat"].shape == (128, 128)
+    # averaged, not subsampled: the mean value is kept
+    assert abs(drawn["ref"].mean() - result.reference_pre.mean()) < 1e-3
+    _plot_csp(tmp_path / "csp.png", synthetic_result(64))
+    assert drawn["ref"].shape == (64, 64)  # a small pair as it is
