@@ -294,6 +294,14 @@ class RunConfig(_Section):
         "kept only when it makes the pair more alike, the registration starts from it and "
         "every output is of the composed map.",
     )
+    prealign_contrast_map: bool = Field(
+        True,
+        description="On a pair of two contrasts (optimize.similarity's check), estimate and "
+        "judge the pre-alignment on the matching image mapped to the reference's contrast (the "
+        "reference's mean per matching intensity), when that map explains at least half of "
+        "the reference's variance; the registration itself sees the original images; off in "
+        "the thesis preset.",
+    )
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
     multiscale: MultiscaleConfig = Field(default_factory=MultiscaleConfig)
     optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
@@ -320,6 +328,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # in every cycle (no downsampled cycles).
     "thesis": {
         "prealign": "none",
+        "prealign_contrast_map": False,
         "preprocess": {
             "perona_malik": {"conductance": 0.2, "conductance_scale": "relative",
                              "dt": 0.125, "function": "exponential"},

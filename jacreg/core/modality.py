@@ -237,3 +237,65 @@ def edge_alignment(reference: np.ndarray, other: np.ndarray,
         inner, norms = inner[mask], norms[mask]
     total = float(norms.sum(dtype=np.float64))
     return float(inner.sum(dtype=np.float64)) / total if total > 1e-20 else float("nan")
+
+
+#: Bins of the matching image's intensities in :func:`contrast_mapped` (16: at 32 px a
+#: bin still holds about 64 pixels of the 1024).
+CONTRAST_MAP_BINS = 16
+
+#: :func:`contrast_mapped` gives up below this explained fraction of the reference's
+#: variance. On the bundled multi-modal samples (32-128 px) the map explains 0.69-0.96 of
+#: it, on the two-stain pair 0.05-0.09: there one stain's intensity says little about the
+#: other's, and the mapped image would be nearly flat.
+CONTRAST_MAP_MIN_EXPLAINED = 0.5
+
+
+def contrast_mapped(reference: np.ndarray, matching: np.ndarray,
+                    reference_mask: np.ndarray | None = None,
+                    matching_mask: np.ndarray | None = None) -> np.ndarray | None:
+    """``matching`` in the reference's contrast: each intensity ``m`` becomes ``E[R | M = m]``.
+
+    The conditional mean of the reference per bin of the matching intensities
+    (:data:`CONTRAST_MAP_BINS`, both images blurred by :data:`STATISTICS_SIGMA`, the
+    pixels as they lie, so for a pair that is not far from aligned), linear between
+    the bins' centres. It undoes an inversion, a non-monotone remapping or a channel
+    change well enough for intensity-based estimators (ECC) and the pre-alignment
+    guard, which judge a model on the two images' intensities and gradients: a
+    non-monotone contrast gives the two images edges of opposite sign at one place
+    and none at another.
+
+    Parameters
+    ----------
+    reference, matching : ndarray, shape (H, W)
+        The pair (float, one scale for both).
+    reference_mask, matching_mask : ndarray of bool, shape (H, W), optional
+        Only the pixels inside both count for the statistics.
+
+    Returns
+    -------
+    ndarray, shape (H, W), float64, or None
+        The mapped matching image; None when the map explains less than
+        :data:`CONTRAST_MAP_MIN_EXPLAINED` of the reference's variance (or either
+        image is flat), so that a poor map never replaces the image.
+    """
+    ref, mat = _smoothed(reference), _smoothed(matching)
+    inside = np.ones(ref.shape, bool)
+    for mask in (reference_mask, matching_mask):
+        if mask is not None:
+            inside &= mask
+    ref, mat = ref[inside].astype(np.float64), mat[inside].astype(np.float64)
+    if ref.size == 0 or np.ptp(mat) == 0 or ref.var() <= 0:
+        return None
+    low, high = float(mat.min()), float(mat.max())
+    width = (high - low) / CONTRAST_MAP_BINS
+    index = np.minimum(((mat - low) / width).astype(np.intp), CONTRAST_MAP_BINS - 1)
+    counts = np.bincount(index, minlength=CONTRAST_MAP_BINS)
+    sums = np.bincount(index, weights=ref, minlength=CONTRAST_MAP_BINS)
+    filled = counts > 0
+    means = sums[filled] / counts[filled]
+    explained = 1.0 - float(((ref - (sums / np.maximum(counts, 1))[index]) ** 2).mean()
+                            / ref.var())
+    if explained < CONTRAST_MAP_MIN_EXPLAINED:
+        return None
+    centres = low + (np.arange(CONTRAST_MAP_BINS) + 0.5) * width
+    return np.interp(np.asarray(matching, np.float64), centres[filled], means)

@@ -28,7 +28,12 @@ import numpy as np
 from ..config import RunConfig, resolve
 from ..core import prealign
 from ..core.masks import as_mask, fill_outside
-from ..core.modality import MISMATCH_LIMIT, intensity_mismatch
+from ..core.modality import (
+    MISMATCH_LIMIT,
+    check_modality,
+    contrast_mapped,
+    intensity_mismatch,
+)
 from ..errors import ConfigError, ImageError, JacregWarning
 from ..io import check_field, check_mask, check_pair
 from ..result import Registration, compute_metrics
@@ -150,6 +155,25 @@ def _prealign_models(reference: np.ndarray, matching: np.ndarray, kind: str,
     return "auto" if mismatch < MISMATCH_LIMIT else "rigid"
 
 
+def _contrast_judged(reference: np.ndarray, matching: np.ndarray,
+                     reference_mask: np.ndarray | None,
+                     matching_mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The pair the pre-alignment is estimated and guarded on (``prealign_contrast_map``).
+
+    On a pair of two contrasts (:func:`jacreg.core.modality.check_modality`) the
+    matching image mapped to the reference's contrast
+    (:func:`jacreg.core.modality.contrast_mapped`), when the map fits; otherwise the
+    pair itself. ECC and the guard's gradient measure compare intensities and edge
+    directions, which a non-monotone contrast scrambles: on the 32 px pair
+    ``phantom_rot10_nonmonotone`` the guard kept no model (EPE ratio 0.76), on the
+    mapped pair it keeps the rigid fit (0.12).
+    """
+    if check_modality(reference, matching, reference_mask, matching_mask).same_contrast:
+        return reference, matching
+    mapped = contrast_mapped(reference, matching, reference_mask, matching_mask)
+    return (reference, matching) if mapped is None else (reference, mapped)
+
+
 def _settle(result: Registration, config: RunConfig, kept: str) -> None:
     """Give the elastic stage's ``result`` the run's own ``config`` and the model ``kept``.
 
@@ -185,8 +209,11 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     """
     started = time.perf_counter()
     filled = fill_outside(reference, reference_mask), fill_outside(matching, matching_mask)
-    guarded = prealign.guarded_estimate(*filled, _prealign_models(*filled, config.prealign,
-                                                                  reference_mask, matching_mask))
+    models = _prealign_models(*filled, config.prealign, reference_mask, matching_mask)
+    judged = filled
+    if config.prealign_contrast_map:
+        judged = _contrast_judged(*filled, reference_mask, matching_mask)
+    guarded = prealign.guarded_estimate(*judged, models)
     if guarded.rejected and config.prealign != "auto":
         warnings.warn(JacregWarning(
             f"prealign: {config.prealign} did not make the pair more alike than "
