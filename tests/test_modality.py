@@ -223,3 +223,29 @@ def test_the_short_blur_schedule_of_two_contrasts_keeps_the_small_motions_of_an_
     assert auto.metrics["cycles"][0]["blur"] == TWO_CONTRASTS_BLUR < 16
     assert auto.metrics["epe_ratio"] < 0.45
     assert not auto.metrics["diverged"]
+
+
+def test_the_contrast_map_undoes_a_non_monotone_remap_and_refuses_an_unrelated_image():
+    from jacreg.core.modality import contrast_mapped
+
+    y, x = np.mgrid[0:48, 0:48] / 47.0
+    reference = 0.5 + 0.4 * np.sin(5 * x) * np.cos(4 * y)  # smooth, values 0.1 .. 0.9
+    remapped = 0.5 + 0.5 * np.sin(1.5 * np.pi * reference)  # up, then down: not invertible
+    mapped = contrast_mapped(reference, remapped)
+    # where the remap is one-to-one (matching values under 0.6 come from the falling part
+    # only) the map returns the reference; elsewhere it averages the two branches
+    one_to_one = remapped < 0.6
+    assert np.abs(mapped - reference)[one_to_one].mean() < 0.01
+    assert np.abs(remapped - reference)[one_to_one].mean() > 0.4
+    assert np.abs(mapped - reference).mean() < 0.1 < 0.4 < np.abs(remapped - reference).mean()
+    assert np.corrcoef(mapped.ravel(), reference.ravel())[0, 1] > 0.8
+    noise = np.random.default_rng(0).random(reference.shape)
+    assert contrast_mapped(reference, noise) is None  # explains a few % of the variance
+    assert contrast_mapped(reference, np.full_like(reference, 0.3)) is None  # flat
+
+
+def test_the_thesis_preset_pins_the_contrast_map_off():
+    from jacreg.methods import as_config
+
+    assert as_config({"preset": "thesis"}).prealign_contrast_map is False
+    assert as_config({}).prealign_contrast_map is True

@@ -355,3 +355,33 @@ def test_guard_keeps_a_true_rotation_across_a_non_monotone_contrast(name):
     for elastic in ("elastic", "elastic_nonmonotone", "elastic_t2bias"):
         reference, matching, _ = _pair(elastic, 128)
         assert prealign.guarded_estimate(reference, matching, "rigid").kept == "none"
+
+
+def test_the_contrast_map_lets_the_guard_keep_the_rotation_of_a_small_non_monotone_pair():
+    # at 32 px the non-monotone contrast scrambles the edges the guard and ECC compare: on
+    # the pair itself no rigid fit passes; on the matching image mapped to the reference's
+    # contrast the 10 degree rotation is found and kept
+    import jacreg
+    from jacreg.methods import _contrast_judged
+
+    reference, matching, truth = _pair("phantom_rot10_nonmonotone", 32)
+    assert prealign.guarded_estimate(reference / 255.0, matching / 255.0, "rigid").kept == "none"
+    judged = _contrast_judged(reference / 255.0, matching / 255.0, None, None)
+    kept = prealign.guarded_estimate(*judged, "rigid")
+    assert kept.kept == "rigid"
+    assert abs(prealign.angle_and_scale(kept.matrix)[0] - 10.0) < 2.0
+    # through register: the elastic stage starts from it (EPE ratio 0.76 without the map)
+    with_map = jacreg.register(reference, matching, ground_truth=truth).metrics
+    without = jacreg.register(reference, matching, {"prealign_contrast_map": False},
+                              ground_truth=truth).metrics
+    assert (with_map["prealign_kept"], without["prealign_kept"]) == ("rigid", "none")
+    assert with_map["epe_ratio"] < 0.3 < 0.6 < without["epe_ratio"]
+
+
+def test_the_contrast_map_leaves_a_pair_of_one_contrast_and_the_two_stains_alone():
+    from jacreg.methods import _contrast_judged
+
+    for name in ("phantom_rot10", "histology_stains"):  # one contrast; a map that explains little
+        reference, matching = (image / 255.0 for image in _pair(name, 64)[:2])
+        judged = _contrast_judged(reference, matching, None, None)
+        assert judged[0] is reference and judged[1] is matching
