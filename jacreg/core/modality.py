@@ -257,12 +257,13 @@ def contrast_mapped(reference: np.ndarray, matching: np.ndarray,
 
     The conditional mean of the reference per bin of the matching intensities
     (:data:`CONTRAST_MAP_BINS`, both images blurred by :data:`STATISTICS_SIGMA`, the
-    pixels as they lie, so for a pair that is not far from aligned), linear between
-    the bins' centres. It undoes an inversion, a non-monotone remapping or a channel
-    change well enough for intensity-based estimators (ECC) and the pre-alignment
-    guard, which judge a model on the two images' intensities and gradients: a
-    non-monotone contrast gives the two images edges of opposite sign at one place
-    and none at another.
+    pixels as they lie, so it is estimated best on a pair that is not far from
+    aligned), applied to the unblurred matching image, linear between the bins'
+    centres. It undoes an inversion, and a non-monotone remapping where that is
+    one-to-one, well enough for the intensity-based estimator (ECC) and the
+    pre-alignment guard, which judge a model on the two images' intensities and
+    gradients: a non-monotone contrast gives the two images edges of opposite sign
+    at one place and none at another.
 
     Parameters
     ----------
