@@ -103,6 +103,10 @@ class Registration:
     prealign_kept : str, optional
         The pre-alignment model the guard kept (:func:`jacreg.core.prealign.guarded_estimate`):
         ``"none"`` when nothing was kept or nothing was asked for.
+    prealign_contrast_mapped : bool
+        True when the pre-alignment was estimated and judged on the matching image mapped
+        to the reference's contrast (``prealign_contrast_map``,
+        :func:`jacreg.core.modality.contrast_mapped`).
     config_used : RunConfig, optional
         The config as it ran, every ``auto`` decided: ``optimize.similarity`` (the term
         and, on a pair of two contrasts, the keys and blur count it sets),
@@ -136,6 +140,7 @@ class Registration:
     similarity_used: str | None = None
     intensity_mismatch: float | None = None
     prealign_kept: str | None = None
+    prealign_contrast_mapped: bool = False
     config_used: RunConfig | None = None
 
     @property
@@ -268,6 +273,7 @@ def compute_metrics(
         "prealign_matrix": (np.eye(2, 3) if result.prealign_matrix is None
                             else result.prealign_matrix).tolist(),
         "prealign_kept": result.prealign_kept or "none",
+        "prealign_contrast_mapped": bool(result.prealign_contrast_mapped),
         "wall_time_s": wall_time_s,
         "optimize_time_s": float(sum(c.optimize_time_s for c in result.cycles)),
         "jacreg_version": __version__,

@@ -151,7 +151,9 @@ def _log_choices(log: logging.Logger, result: Registration) -> None:
         figure = f" (intensity mismatch {mismatch:.3f})" if mismatch is not None else ""
         log.info("similarity auto: %s%s; ran with %s", contrast, figure, "; ".join(changes))
     if given.prealign == "auto" and result.prealign_kept is not None:
-        log.info("prealign auto: kept %s", result.prealign_kept)
+        log.info("prealign auto: kept %s%s", result.prealign_kept,
+                 " (estimated on the matching image mapped to the reference's contrast)"
+                 if result.prealign_contrast_mapped else "")
 
 
 def _write_report(staging: Path, name: str, log: logging.Logger) -> None:

@@ -375,6 +375,8 @@ def test_the_contrast_map_lets_the_guard_keep_the_rotation_of_a_small_non_monoto
     without = jacreg.register(reference, matching, {"prealign_contrast_map": False},
                               ground_truth=truth).metrics
     assert (with_map["prealign_kept"], without["prealign_kept"]) == ("rigid", "none")
+    assert (with_map["prealign_contrast_mapped"], without["prealign_contrast_mapped"]) == (
+        True, False)
     assert with_map["epe_ratio"] < 0.3 < 0.6 < without["epe_ratio"]
 
 
@@ -385,3 +387,7 @@ def test_the_contrast_map_leaves_a_pair_of_one_contrast_and_the_two_stains_alone
         reference, matching = (image / 255.0 for image in _pair(name, 64)[:2])
         judged = _contrast_judged(reference, matching, None, None)
         assert judged[0] is reference and judged[1] is matching
+    import jacreg
+
+    metrics = jacreg.register(reference, matching, {"stop.max_iterations": 5}).metrics
+    assert metrics["prealign_contrast_mapped"] is False  # the two stains: the map was refused

@@ -213,6 +213,7 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     judged = filled
     if config.prealign_contrast_map:
         judged = _contrast_judged(*filled, reference_mask, matching_mask)
+    mapped = judged[1] is not filled[1]
     guarded = prealign.guarded_estimate(*judged, models)
     if guarded.rejected and config.prealign != "auto":
         warnings.warn(JacregWarning(
@@ -224,7 +225,9 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
                           ground_truth=ground_truth, progress=progress, callback=callback,
                           reference_mask=reference_mask, matching_mask=matching_mask)
         _settle(result, config, "none")
-        result.metrics.update(prealign_kept="none", wall_time_s=time.perf_counter() - started)
+        result.prealign_contrast_mapped = mapped
+        result.metrics.update(prealign_kept="none", prealign_contrast_mapped=mapped,
+                              wall_time_s=time.perf_counter() - started)
         return result
     matrix = guarded.matrix
     elastic = config.model_copy(update={"prealign": "none"})
@@ -241,6 +244,7 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
                           progress=progress, callback=callback, reference_mask=reference_mask,
                           matching_mask=carried_mask)
     _settle(result, config, guarded.kept)
+    result.prealign_contrast_mapped = mapped
     result.matching = matching
     result.matching_mask = matching_mask
     result.prealign_matrix = matrix

@@ -77,6 +77,8 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "pictures_skipped": "pictures that failed and were skipped",
     "prealign_matrix": "the pre-alignment, reference pixel (x, y, 1) to matching pixel (x, y)",
     "prealign_kept": "the pre-alignment model the guard kept (none when it kept nothing)",
+    "prealign_contrast_mapped": "true when the pre-alignment was estimated on the matching "
+                                "image mapped to the reference's contrast",
     "mi_image_before": "mutual information of reference and matching over the whole image",
     "mi_image_after": "mutual information of reference and warped over the whole image "
                       "(uncovered pixels as 0); diverged compares the two",
