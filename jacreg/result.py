@@ -24,7 +24,7 @@ from .core.metrics import (
     mutual_information,
     ncc,
 )
-from .core.modality import edge_alignment
+from .core.modality import edge_agreement
 from .core.prealign import resample
 from .core.sampling import resample_along
 from .errors import JacregWarning
@@ -214,10 +214,27 @@ DIVERGED_NCC = 0.01
 DIVERGED_MI = 0.02
 
 #: ``diverged``: the warped image's edges run along the reference's less than this
-#: (:func:`jacreg.core.modality.edge_alignment`). Measured with the defaults at 32-128 px: at
-#: least 0.95 on the samples (Gaussian noise up to 0.05 included), at most 0.896 on pairs of
-#: unrelated images, whose mutual information the registration still raises (up to 1.5x).
+#: (:func:`jacreg.core.modality.edge_alignment`) and share fewer of their edges than
+#: :data:`EDGES_SHARED`. Measured with the defaults at 32-128 px (``docs/diverged_measure.py``):
+#: at least 0.95 on every bundled sample registered to an EPE ratio below 0.3 (Gaussian noise
+#: up to 0.05 included), but 0.88-0.92 on 4 of the 36 large-motion pairs in another contrast
+#: (``samples/prealign`` photographs with a T2-like or non-monotone remap, which folds some
+#: edges and adds others) registered to EPE ratios of 0.01-0.09; at most 0.906 on 21 pairs of
+#: unrelated images, whose mutual information the registration still raises (up to 2.5x).
+#: This figure alone flagged those 4 runs.
 EDGES_ALIGNED = 0.92
+
+#: ``diverged``: with an edge alignment below :data:`EDGES_ALIGNED`, the counterpart share
+#: (:func:`jacreg.core.modality.edge_agreement`: of each image's edge energy, the part with a
+#: parallel edge in the other, the smaller of the two) is below this. Measured with the
+#: defaults (``docs/diverged_measure.py``, 185 runs at 32-128 px: the samples, the 48
+#: large-motion pairs, noisy pairs, 21 unrelated pairs, 10 runs made worse by a pinned SSD
+#: term): at least 0.604 on the 120 runs of EPE ratio below 0.3 (0.60-0.64 on the four above),
+#: at most 0.516 on the unrelated pairs (a warped photograph keeps its texture where the
+#: reference is flat), at most 0.55 on the runs made worse (0.41 on the one whose mutual
+#: information rose: the two-stain pair with noise 0.05, EPE ratio 1.55), 0.39-0.42 on the
+#: two-stain pair itself (EPE ratio 0.71-0.75, flagged before and after).
+EDGES_SHARED = 0.56
 
 
 def compute_metrics(
@@ -283,12 +300,16 @@ def compute_metrics(
     inner = cv2.erode(covered_2d.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     if inside is not None:
         inner &= inside
-    metrics["edge_alignment_before"] = edge_alignment(result.reference, result.matching, inside)
-    metrics["edge_alignment_after"] = edge_alignment(result.reference, result.rendering.warped,
-                                                     inner)
+    metrics["edge_alignment_before"], metrics["edge_counterpart_before"] = edge_agreement(
+        result.reference, result.matching, inside)
+    metrics["edge_alignment_after"], metrics["edge_counterpart_after"] = edge_agreement(
+        result.reference, result.rendering.warped, inner)
     before, after = metrics["mi_image_before"], metrics["mi_image_after"]
     less_similar = bool(after < (1 - DIVERGED_MI) * before)
-    unaligned = bool(metrics["edge_alignment_after"] < EDGES_ALIGNED)  # False for NaN
+    # edges of another contrast may fold or vanish (alignment below the limit): only edges
+    # that also lack a counterpart mark unrelated images (NaN compares False: not judged)
+    unaligned = bool(metrics["edge_alignment_after"] < EDGES_ALIGNED
+                     and metrics["edge_counterpart_after"] < EDGES_SHARED)
     metrics["diverged"] = less_similar or unaligned
     if less_similar:
         reason = ("the registration made the images less similar than not moving (mutual "
@@ -296,8 +317,9 @@ def compute_metrics(
                   "compare the settings with the defaults (jacreg validate)")
     elif unaligned:
         reason = ("the registration did not align the images' edges (edge alignment "
-                  f"{metrics['edge_alignment_after']:.2f}, below {EDGES_ALIGNED}): the images may "
-                  "be unrelated, and the result is probably not usable")
+                  f"{metrics['edge_alignment_after']:.2f}, below {EDGES_ALIGNED}; edges with a "
+                  f"counterpart {metrics['edge_counterpart_after']:.2f}, below {EDGES_SHARED}): "
+                  "the images may be unrelated, and the result is probably not usable")
     if metrics["diverged"]:
         if result.config.preset == "thesis":
             reason += "; the thesis preset can do this by design"

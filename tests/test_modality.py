@@ -183,12 +183,26 @@ def test_edge_alignment_is_invariant_to_the_contrast_and_drops_with_a_shift():
     assert np.isnan(edge_alignment(reference, np.full_like(reference, 0.5)))
 
 
+def test_edge_counterparts_do_not_depend_on_the_contrast_and_are_few_for_unrelated_images():
+    from jacreg.core.modality import edge_agreement
+    from jacreg.result import EDGES_SHARED
+
+    reference, matching, _ = _sample(64, "photo_translation")
+    alignment, counterpart = edge_agreement(reference, reference)
+    assert alignment == pytest.approx(1.0) and EDGES_SHARED < counterpart < 1.0
+    for remap in (1.0 - reference, 0.3 * reference + 0.5, -2.0 * reference):
+        assert edge_agreement(reference, remap)[1] == pytest.approx(counterpart, rel=1e-5)
+    phantom, _, _ = _sample(64, "elastic")
+    assert edge_agreement(phantom, matching)[1] < 0.5 * EDGES_SHARED
+    assert np.isnan(edge_agreement(reference, np.full_like(reference, 0.5))[1])
+
+
 @pytest.mark.parametrize(("reference", "matching"), [
     ("elastic", "photo_channels"), ("photo_translation", "elastic")])
 def test_registering_two_unrelated_images_is_flagged_diverged(reference, matching):
     """The registration raises the pair's mutual information, but cannot align the edges."""
     from jacreg.errors import JacregWarning
-    from jacreg.result import EDGES_ALIGNED
+    from jacreg.result import EDGES_ALIGNED, EDGES_SHARED
 
     fixed, _, _ = _sample(32, reference)
     _, moving, _ = _sample(32, matching)
@@ -196,7 +210,37 @@ def test_registering_two_unrelated_images_is_flagged_diverged(reference, matchin
         result = jacreg.register(fixed, moving, QUICK)
     assert result.metrics["mi_image_after"] > 0.98 * result.metrics["mi_image_before"]
     assert result.metrics["edge_alignment_after"] < EDGES_ALIGNED
+    assert result.metrics["edge_counterpart_after"] < EDGES_SHARED
     assert result.metrics["diverged"] is True
+
+
+def test_a_well_registered_pair_whose_remap_folds_edges_is_not_flagged(make_samples):
+    """A 40 degree rotation + scale of the photograph in the T2-like contrast, 64 px.
+
+    The registration is close to the truth, but the remap (non-monotone, times a bias field)
+    leaves the edges aligned at about 0.9 only, below :data:`EDGES_ALIGNED`, which alone
+    flagged the run: most edges keep their counterpart, which unrelated images lack.
+    """
+    import warnings
+
+    from jacreg.errors import JacregWarning
+    from jacreg.result import EDGES_ALIGNED, EDGES_SHARED
+
+    pair, size = "photo_rot40_scale105", 64
+    folder = SAMPLES / "prealign" / str(size) / pair
+    reference = cv2.imread(str(folder / "reference.png"), 0)
+    image, (_, inverse) = make_samples.pair_definition(pair, size)
+    other = make_samples.remapped_image(image, "t2bias")
+    matching = make_samples.quantize(make_samples.bias_field(size)
+                                     * make_samples.render(other, size, inverse))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", JacregWarning)
+        result = jacreg.register(reference, matching, ground_truth=np.load(folder / "field.npy"))
+    metrics = result.metrics
+    assert metrics["epe_ratio"] < 0.1
+    assert metrics["edge_alignment_after"] < EDGES_ALIGNED  # the edge alignment alone: flagged
+    assert metrics["edge_counterpart_after"] > EDGES_SHARED + 0.03
+    assert metrics["diverged"] is False
 
 
 @pytest.mark.parametrize("pair", ["phantom_rot10_t2bias", "photo_channels", "elastic"])
@@ -223,3 +267,32 @@ def test_the_short_blur_schedule_of_two_contrasts_keeps_the_small_motions_of_an_
     assert auto.metrics["cycles"][0]["blur"] == TWO_CONTRASTS_BLUR < 16
     assert auto.metrics["epe_ratio"] < 0.45
     assert not auto.metrics["diverged"]
+
+
+def test_a_run_made_worse_is_flagged_by_its_edges_where_the_mutual_information_rose():
+    """The two-stain pair at 64 px with noise of 0.05 (the bench's noisy pairs' seeds).
+
+    The registration ends further from the truth than not moving, yet the mutual
+    information rose a little; the edges neither align nor have counterparts.
+    """
+    import importlib.util
+
+    from jacreg.errors import JacregWarning
+    from jacreg.result import EDGES_ALIGNED, EDGES_SHARED
+
+    path = SAMPLES.parent / "benchmarks" / "noisy_pairs.py"
+    spec = importlib.util.spec_from_file_location("noisy_pairs", path)
+    noisy_pairs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(noisy_pairs)
+    reference, matching, field = _sample(64, "histology_stains")
+    name = "64/histology_stains/0.05"
+    with pytest.warns(JacregWarning, match="did not align the images' edges"):
+        result = jacreg.register(noisy_pairs.noisy(reference, 0.05, name + "/reference"),
+                                 noisy_pairs.noisy(matching, 0.05, name + "/matching"),
+                                 ground_truth=field)
+    metrics = result.metrics
+    assert metrics["epe_ratio"] > 1.0  # worse than not moving
+    assert metrics["mi_image_after"] > metrics["mi_image_before"]  # which MI does not tell
+    assert metrics["edge_alignment_after"] < EDGES_ALIGNED
+    assert metrics["edge_counterpart_after"] < EDGES_SHARED
+    assert metrics["diverged"] is True

@@ -207,6 +207,33 @@ GRADIENT_STRUCTURE_BLUR = 16
 ALIGNMENT_SIGMA = 1.0
 
 
+def _gradient_terms(reference: np.ndarray, other: np.ndarray, mask: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``<gR, gO>^2``, ``|gR|^2`` and ``|gO|^2`` of the blurred images, over ``mask`` (flat)."""
+    ref, oth = (cv2.GaussianBlur(np.asarray(im, np.float32), (0, 0), ALIGNMENT_SIGMA)
+                for im in (reference, other))
+    rx, ry = np.gradient(ref, axis=1), np.gradient(ref, axis=0)
+    ox, oy = np.gradient(oth, axis=1), np.gradient(oth, axis=0)
+    inner = (rx * ox + ry * oy) ** 2
+    ref_norm, oth_norm = rx * rx + ry * ry, ox * ox + oy * oy
+    if mask is not None:
+        return inner[mask], ref_norm[mask], oth_norm[mask]
+    return inner.ravel(), ref_norm.ravel(), oth_norm.ravel()
+
+
+def _alignment(inner: np.ndarray, ref_norm: np.ndarray, oth_norm: np.ndarray) -> float:
+    total = float((ref_norm * oth_norm).sum(dtype=np.float64))
+    return float(inner.sum(dtype=np.float64)) / total if total > 1e-20 else float("nan")
+
+
+#: The soft floor of :func:`edge_agreement`'s counterpart share: a gradient counts as an
+#: edge by ``|g|^2 / (|g|^2 + eps^2)``, ``eps`` this fraction of the image's mean gradient
+#: norm (over the mask). A plateau, measured on the images of ``docs/diverged_measure.py``'s
+#: 185 runs: the smallest share of a run of EPE ratio below 0.3 minus the largest of an
+#: unrelated pair is 0.111 / 0.103 / 0.088 / 0.070 for 0.25 / 0.35 / 0.5 / 0.7.
+COUNTERPART_EPS = 0.5
+
+
 def edge_alignment(reference: np.ndarray, other: np.ndarray,
                    mask: np.ndarray | None = None) -> float:
     """How parallel the two images' edges run: ``sum <gR, gO>^2 / sum |gR|^2 |gO|^2``.
@@ -227,13 +254,47 @@ def edge_alignment(reference: np.ndarray, other: np.ndarray,
     float
         NaN when the two images share no gradient (nothing to judge).
     """
-    ref, oth = (cv2.GaussianBlur(np.asarray(im, np.float32), (0, 0), ALIGNMENT_SIGMA)
-                for im in (reference, other))
-    rx, ry = np.gradient(ref, axis=1), np.gradient(ref, axis=0)
-    ox, oy = np.gradient(oth, axis=1), np.gradient(oth, axis=0)
-    inner = (rx * ox + ry * oy) ** 2
-    norms = (rx * rx + ry * ry) * (ox * ox + oy * oy)
-    if mask is not None:
-        inner, norms = inner[mask], norms[mask]
-    total = float(norms.sum(dtype=np.float64))
-    return float(inner.sum(dtype=np.float64)) / total if total > 1e-20 else float("nan")
+    return _alignment(*_gradient_terms(reference, other, mask))
+
+
+def edge_agreement(reference: np.ndarray, other: np.ndarray,
+                   mask: np.ndarray | None = None) -> tuple[float, float]:
+    """:func:`edge_alignment` and the share of each image's edges the other one shares.
+
+    The alignment weighs every pixel by ``|gR|^2 |gO|^2``, so edges of one image
+    where the other is flat do not count: a warp that slides some edges of a
+    textured image onto the few edges of an unrelated smooth one raises it to
+    about 0.9, as high as a well registered pair of a non-monotone contrast
+    whose remap folds or flattens some edges. The counterpart share tells the
+    two apart: of the edge energy of ``R``, the part with a parallel edge in
+    ``O``, ``sum <gR, gO>^2 / (|gO|^2 + eps_O^2) / sum |gR|^2`` (``eps_O`` is
+    :data:`COUNTERPART_EPS` times ``O``'s mean gradient norm: a weak gradient
+    counts as half an edge or less), the same from ``O`` to ``R``, and the
+    smaller of the two. The textured image's edges that were left where the
+    other image is flat have no counterpart; an image in another contrast
+    keeps most of its edges where the scene has them.
+
+    Parameters
+    ----------
+    reference, other : ndarray, shape (H, W)
+    mask : ndarray of bool, shape (H, W), optional
+        The pixels counted.
+
+    Returns
+    -------
+    alignment, counterpart : float
+        The first as :func:`edge_alignment`; both NaN when either image has no
+        gradient on the mask. The counterpart share is in [0, 1] (1 only for
+        images whose edges are all strong and parallel).
+    """
+    inner, ref_norm, oth_norm = _gradient_terms(reference, other, mask)
+    alignment = _alignment(inner, ref_norm, oth_norm)
+    ref_total = float(ref_norm.sum(dtype=np.float64))
+    oth_total = float(oth_norm.sum(dtype=np.float64))
+    if ref_total <= 1e-20 or oth_total <= 1e-20:
+        return alignment, float("nan")
+    ref_eps = COUNTERPART_EPS * float(np.sqrt(ref_norm).mean(dtype=np.float64))
+    oth_eps = COUNTERPART_EPS * float(np.sqrt(oth_norm).mean(dtype=np.float64))
+    ref_share = float((inner / (oth_norm + oth_eps ** 2)).sum(dtype=np.float64)) / ref_total
+    oth_share = float((inner / (ref_norm + ref_eps ** 2)).sum(dtype=np.float64)) / oth_total
+    return alignment, min(ref_share, oth_share)

@@ -81,11 +81,16 @@ METRIC_DESCRIPTIONS: dict[str, str] = {
     "mi_image_after": "mutual information of reference and warped over the whole image "
                       "(uncovered pixels as 0); diverged compares the two",
     "diverged": "true when mi_image_after is more than 2 % below mi_image_before, or "
-                "edge_alignment_after is below 0.92 (unrelated images)",
+                "edge_alignment_after is below 0.92 and edge_counterpart_after below 0.56 "
+                "(unrelated images)",
     "edge_alignment_before": "how parallel the edges of reference and matching run "
                              "(gradient-weighted mean cos^2, 1 = all along each other)",
     "edge_alignment_after": "the same for reference and warped (covered pixels); "
-                            "diverged below 0.92",
+                            "diverged below 0.92 (with edge_counterpart_after below 0.56)",
+    "edge_counterpart_before": "share of the edges of reference and matching with a parallel "
+                               "edge in the other image (the smaller of the two)",
+    "edge_counterpart_after": "the same for reference and warped (covered pixels); "
+                              "diverged below 0.56 (with edge_alignment_after below 0.92)",
     "similarity_used": "intensity term that ran (ssd, ncc, mi; none = off), after "
                        "optimize.similarity: auto",
     "intensity_mismatch": "distance of the two intensity distributions (reference std); "
