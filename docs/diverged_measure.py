@@ -15,6 +15,8 @@ Registers, with the defaults, one process, one OpenCV thread:
 - ``worse``: the SSD intensity term pinned on the inverted and non-monotone pairs, which it
   drives the wrong way (a miss is a run that ends worse than not moving, unflagged).
 
+``--sizes 256`` runs the samples and the unrelated pairs at 256 px instead.
+
 Prints one Markdown row per run (EPE ratio, mutual information and edge alignment before
 and after, the figures of the rule, ``diverged`` and why) and the count of false alarms
 (``diverged`` on a run of EPE ratio below :data:`GOOD`) and misses (not ``diverged`` on an
@@ -45,14 +47,14 @@ GOOD = 0.3
 
 #: Unrelated pairs: (reference's pair, matching's pair), sizes.
 UNRELATED = [
-    ("elastic", "photo_channels", (32, 64, 128)),
-    ("photo_translation", "elastic", (32, 64, 128)),
-    ("template_shift", "photo_translation", (32, 64, 128)),
-    ("photo_channels", "phantom_rot10_t2bias", (32, 64, 128)),
-    ("elastic_nonmonotone", "photo_translation", (32, 64, 128)),
-    ("mri_elastic", "photo_translation", (64, 128)),
-    ("histology_elastic", "elastic_inverted", (64, 128)),
-    ("photo_translation", "histology_elastic", (64, 128)),
+    ("elastic", "photo_channels", (32, 64, 128, 256)),
+    ("photo_translation", "elastic", (32, 64, 128, 256)),
+    ("template_shift", "photo_translation", (32, 64, 128, 256)),
+    ("photo_channels", "phantom_rot10_t2bias", (32, 64, 128, 256)),
+    ("elastic_nonmonotone", "photo_translation", (32, 64, 128, 256)),
+    ("mri_elastic", "photo_translation", (64, 128, 256)),
+    ("histology_elastic", "elastic_inverted", (64, 128, 256)),
+    ("photo_translation", "histology_elastic", (64, 128, 256)),
 ]
 
 #: Pairs run with the SSD term pinned (``worse``).
@@ -82,8 +84,6 @@ def runs():
     entries = _entries()
     noisy = _module(ROOT / "benchmarks" / "noisy_pairs.py", "jacreg_noisy_pairs")
     for (size, pair), entry in entries.items():
-        if size > 128:
-            continue
         kind = entry["modality"] if entry["modality"] == "multi" else (
             "real" if entry.get("source") == "real" else "mono")
         yield (kind, size, pair, _read(entry["reference"]), _read(entry["matching"]),
@@ -130,6 +130,8 @@ def runs():
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--save", type=Path, help="write each run's images here (npz)")
+    parser.add_argument("--sizes", nargs="+", type=int, default=[32, 64, 128],
+                        help="the sizes run (the samples and unrelated pairs also at 256)")
     parser.add_argument("--sets", nargs="+",
                         default=["mono", "real", "multi", "large", "noisy", "unrelated", "worse"])
     args = parser.parse_args()
@@ -143,7 +145,7 @@ def main() -> None:
     print("| --- | ---: | --- |" + " ---: |" * (5 + len(extra)) + " --- | --- |")
     alarms, misses, total = [], [], 0
     for kind, size, name, reference, matching, field, overrides in runs():
-        if kind not in args.sets:
+        if kind not in args.sets or size not in args.sizes:
             continue
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

@@ -233,7 +233,9 @@ EDGES_ALIGNED = 0.92
 #: at most 0.516 on the unrelated pairs (a warped photograph keeps its texture where the
 #: reference is flat), at most 0.55 on the runs made worse (0.41 on the one whose mutual
 #: information rose: the two-stain pair with noise 0.05, EPE ratio 1.55), 0.39-0.42 on the
-#: two-stain pair itself (EPE ratio 0.71-0.75, flagged before and after).
+#: two-stain pair itself (EPE ratio 0.71-0.75, flagged before and after). At 256 px (the 17
+#: samples, 8 unrelated pairs): at least 0.83 on the samples but the stains (0.35), at most
+#: 0.35 on the unrelated pairs.
 EDGES_SHARED = 0.56
 
 
