@@ -227,7 +227,10 @@ def test_ngf_relative_alone_registers_an_inverted_pair_as_the_same_pair():
 
     reference, matching, field = _sample(32, "photo_translation")
     settings = {**QUICK, "optimize.objective": "ngf-relative", "optimize.intensity_weight": 0.0,
-                "optimize.damping": 0.2, "optimize.similarity": "ssd"}  # not auto's choice
+                "optimize.damping": 0.2, "optimize.similarity": "ssd",  # not auto's choice
+                # the inverted pair's pre-alignment would be estimated on its contrast-mapped
+                # image, close to the original but not equal: the runs would start apart
+                "prealign_contrast_map": False}
     same = jacreg.register(reference, matching, settings, ground_truth=field)
     inverted = jacreg.register(reference, 255 - matching, settings, ground_truth=field)
     assert same.metrics["epe_ratio"] < 0.3
