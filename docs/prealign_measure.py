@@ -88,10 +88,11 @@ def _registration_run(setting: str, base: dict, entry: dict) -> dict:
         warnings.simplefilter("ignore")  # the guard's "kept ..." and "less similar" lines
         row = bench.quality_run(setting, {**base, "prealign": setting}, entry, None)
         if setting == "auto":  # the kept model: the guard alone, cheap
+            from jacreg.core.modality import check_modality
             from jacreg.methods import _prealign_models  # the models auto tries for this pair
 
             reference, matching = (image / 255.0 for image in bench.load_sample(entry)[:2])
-            models = _prealign_models(reference, matching, "auto", None, None)
+            models = _prealign_models("auto", check_modality(reference, matching))
             row["kept"] = prealign.guarded_estimate(reference, matching, models).kept
     return {**row, "set": entry["set"]}
 

@@ -256,8 +256,9 @@ def sweep(config: Path, output: Path | None, jobs: int | None, scheduler: str | 
     diverged = [row["run_id"] for row in result.rows if row.get("diverged") is True]
     if diverged:  # the runs' own warnings stay in their folders; one line for all of them
         click.echo(f"jacreg: warning: {len(diverged)} of {len(result.rows)} grid points made the "
-                   f"images less similar than not moving (diverged in summary.csv), e.g. "
-                   f"{diverged[0]}", err=True)
+                   f"images less similar than not moving or left their edges unaligned "
+                   f"(diverged in summary.csv; each run.log says which), e.g. {diverged[0]}",
+                   err=True)
     if result.failed:  # said even with -q: a sweep is not done while a point has failed
         _fail(f"{len(result.failed)} of {len(result.rows)} grid points failed; "
               f"see {result.folder / 'summary.csv'}", 1)

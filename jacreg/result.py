@@ -7,6 +7,7 @@ the reports or the CLI (only the numerical modules it measures with).
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -244,6 +245,19 @@ EDGES_ALIGNED = 0.92
 EDGES_SHARED = 0.56
 
 
+def edges_unaligned(alignment: float, counterpart: float) -> bool:
+    """The edge rule of ``diverged``: edges that neither align nor have counterparts.
+
+    Edges of another contrast may fold or vanish (an alignment below
+    :data:`EDGES_ALIGNED`): only edges that also lack a counterpart (a share below
+    :data:`EDGES_SHARED`) mark unrelated images. An alignment of NaN beside a share
+    (edges in both images, never at one place: the share is 0) is as unaligned as it
+    gets; a share of NaN (an image without edges) is not judged.
+    """
+    return bool((alignment < EDGES_ALIGNED or math.isnan(alignment))
+                and counterpart < EDGES_SHARED)
+
+
 def compute_metrics(
     result: Registration,
     *,
@@ -314,10 +328,8 @@ def compute_metrics(
         result.reference, result.rendering.warped, inner)
     before, after = metrics["mi_image_before"], metrics["mi_image_after"]
     less_similar = bool(after < (1 - DIVERGED_MI) * before)
-    # edges of another contrast may fold or vanish (alignment below the limit): only edges
-    # that also lack a counterpart mark unrelated images (NaN compares False: not judged)
-    unaligned = bool(metrics["edge_alignment_after"] < EDGES_ALIGNED
-                     and metrics["edge_counterpart_after"] < EDGES_SHARED)
+    alignment = metrics["edge_alignment_after"]
+    unaligned = edges_unaligned(alignment, metrics["edge_counterpart_after"])
     metrics["diverged"] = less_similar or unaligned
     if less_similar:
         reason = ("the registration made the images less similar than not moving (mutual "
@@ -325,7 +337,7 @@ def compute_metrics(
                   "compare the settings with the defaults (jacreg validate)")
     elif unaligned:
         reason = ("the registration did not align the images' edges (edge alignment "
-                  f"{metrics['edge_alignment_after']:.2f}, below {EDGES_ALIGNED}; edges with a "
+                  f"{alignment:.2f}, below {EDGES_ALIGNED}; edges with a "
                   f"counterpart {metrics['edge_counterpart_after']:.2f}, below {EDGES_SHARED}): "
                   "the images may be unrelated, and the result is probably not usable")
     if metrics["diverged"]:

@@ -150,10 +150,12 @@ def _log_choices(log: logging.Logger, result: Registration) -> None:
         contrast = "one contrast" if result.similarity_used == "ssd" else "two contrasts"
         figure = f" (intensity mismatch {mismatch:.3f})" if mismatch is not None else ""
         log.info("similarity auto: %s%s; ran with %s", contrast, figure, "; ".join(changes))
+    mapped = (" (estimated on the matching image mapped to the reference's contrast)"
+              if result.prealign_contrast_mapped else "")
     if given.prealign == "auto" and result.prealign_kept is not None:
-        log.info("prealign auto: kept %s%s", result.prealign_kept,
-                 " (estimated on the matching image mapped to the reference's contrast)"
-                 if result.prealign_contrast_mapped else "")
+        log.info("prealign auto: kept %s%s", result.prealign_kept, mapped)
+    elif mapped:  # an explicit model, estimated on the mapped image
+        log.info("prealign %s: kept %s%s", given.prealign, result.prealign_kept, mapped)
 
 
 def _write_report(staging: Path, name: str, log: logging.Logger) -> None:

@@ -296,11 +296,12 @@ class RunConfig(_Section):
     )
     prealign_contrast_map: bool = Field(
         True,
-        description="On a pair of two contrasts (optimize.similarity's check), estimate and "
-        "judge the pre-alignment on the matching image mapped to the reference's contrast (the "
-        "reference's mean per matching intensity), when that map explains at least half of "
-        "the reference's variance; the registration itself sees the original images; off in "
-        "the thesis preset.",
+        description="On a pair of two contrasts (the check of optimize.similarity: auto, made "
+        "whatever that key is set to), estimate and judge the pre-alignment on the matching "
+        "image mapped to the reference's contrast (the reference's mean per matching "
+        "intensity), when that map explains at least half of the reference's variance over at "
+        "least 512 pixels; the registration itself sees the original images; off in the "
+        "thesis preset.",
     )
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig)
     multiscale: MultiscaleConfig = Field(default_factory=MultiscaleConfig)

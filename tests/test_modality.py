@@ -286,6 +286,14 @@ def test_the_contrast_map_undoes_a_non_monotone_remap_and_refuses_an_unrelated_i
     noise = np.random.default_rng(0).random(reference.shape)
     assert contrast_mapped(reference, noise) is None  # explains a few % of the variance
     assert contrast_mapped(reference, np.full_like(reference, 0.3)) is None  # flat
+    # too few pixels for 16 bins: without the floor 18 of these 20 unrelated pairs would pass
+    rng = np.random.default_rng(1)
+    small = [contrast_mapped(rng.random((4, 4)), rng.random((4, 4))) for _ in range(20)]
+    assert all(mapped is None for mapped in small)
+    inside = np.zeros(reference.shape, bool)
+    inside[10:20, 10:20] = True  # 100 pixels inside the mask
+    assert contrast_mapped(reference, remapped, inside) is None
+    assert contrast_mapped(reference, remapped, ~inside) is not None  # 2204 pixels
 
 
 def test_the_thesis_preset_pins_the_contrast_map_off():
@@ -322,3 +330,19 @@ def test_a_run_made_worse_is_flagged_by_its_edges_where_the_mutual_information_r
     assert metrics["edge_alignment_after"] < EDGES_ALIGNED
     assert metrics["edge_counterpart_after"] < EDGES_SHARED
     assert metrics["diverged"] is True
+
+
+def test_the_edge_rule_judges_edges_that_never_meet_and_leaves_flat_images_alone():
+    from jacreg.core.modality import edge_agreement
+    from jacreg.result import EDGES_ALIGNED, EDGES_SHARED, edges_unaligned
+
+    left, right = np.zeros((32, 32)), np.zeros((32, 32))
+    left[:, 5:8] = 1.0  # a bar on the left ...
+    right[:, 24:27] = 1.0  # ... and one on the right: edges in both, never at one place
+    alignment, counterpart = edge_agreement(left, right)
+    assert np.isnan(alignment) and counterpart < EDGES_SHARED
+    assert edges_unaligned(alignment, counterpart)
+    assert not edges_unaligned(*edge_agreement(left, np.zeros((32, 32))))  # no edges: not judged
+    assert not edges_unaligned(*edge_agreement(left, left))  # one image: aligned
+    assert edges_unaligned(EDGES_ALIGNED - 0.01, EDGES_SHARED - 0.01)
+    assert not edges_unaligned(EDGES_ALIGNED - 0.01, EDGES_SHARED + 0.01)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -332,10 +333,13 @@ def test_the_scatterplot_is_drawn_from_the_pair_averaged_down_to_128_px(tmp_path
 
     drawn = {}
     monkeypatch.setattr(csp, "plot_csp", lambda path, ref, mat: drawn.update(ref=ref, mat=mat))
-    result = synthetic_result(300)
+    noise = np.random.default_rng(0).random((300, 300)).astype(np.float32)
+    result = dataclasses.replace(synthetic_result(300), reference_pre=noise)
     _plot_csp(tmp_path / "csp.png", result)
     assert drawn["ref"].shape == drawn["mat"].shape == (128, 128)
-    # averaged, not subsampled: the mean value is kept
-    assert abs(drawn["ref"].mean() - result.reference_pre.mean()) < 1e-3
+    # averaged, not subsampled: about 5.5 pixels per value, so the noise's spread falls by
+    # about 2.3x (picking pixels would keep it), and its mean is kept
+    assert drawn["ref"].std() < 0.6 * noise.std()
+    assert abs(drawn["ref"].mean() - noise.mean()) < 1e-2
     _plot_csp(tmp_path / "csp.png", synthetic_result(64))
     assert drawn["ref"].shape == (64, 64)  # a small pair as it is

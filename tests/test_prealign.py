@@ -337,11 +337,12 @@ def test_guard_rejects_a_fit_that_slides_the_image_away():
                                               ("elastic_t2bias", "rigid"),
                                               ("elastic_nonmonotone", "rigid")])
 def test_auto_tries_a_scale_only_on_a_pair_of_one_intensity_distribution(name, models):
+    from jacreg.core.modality import check_modality
     from jacreg.methods import _prealign_models
 
-    reference, matching = _pair(name, 64)[:2]
-    assert _prealign_models(reference, matching, "auto", None, None) == models
-    assert _prealign_models(reference, matching, "similarity", None, None) == "similarity"
+    check = check_modality(*_pair(name, 64)[:2])
+    assert _prealign_models("auto", check) == models
+    assert _prealign_models("similarity", check) == "similarity"
 
 
 @pytest.mark.parametrize("name", ["phantom_rot10_nonmonotone", "phantom_rot10_t2bias"])
@@ -362,11 +363,13 @@ def test_the_contrast_map_lets_the_guard_keep_the_rotation_of_a_small_non_monoto
     # the pair itself no rigid fit passes; on the matching image mapped to the reference's
     # contrast the 10 degree rotation is found and kept
     import jacreg
+    from jacreg.core.modality import check_modality
     from jacreg.methods import _contrast_judged
 
     reference, matching, truth = _pair("phantom_rot10_nonmonotone", 32)
-    assert prealign.guarded_estimate(reference / 255.0, matching / 255.0, "rigid").kept == "none"
-    judged = _contrast_judged(reference / 255.0, matching / 255.0, None, None)
+    pair = reference / 255.0, matching / 255.0
+    assert prealign.guarded_estimate(*pair, "rigid").kept == "none"
+    judged = _contrast_judged(*pair, None, None, check_modality(*pair))
     kept = prealign.guarded_estimate(*judged, "rigid")
     assert kept.kept == "rigid"
     assert abs(prealign.angle_and_scale(kept.matrix)[0] - 10.0) < 2.0
@@ -381,13 +384,31 @@ def test_the_contrast_map_lets_the_guard_keep_the_rotation_of_a_small_non_monoto
 
 
 def test_the_contrast_map_leaves_a_pair_of_one_contrast_and_the_two_stains_alone():
+    from jacreg.core.modality import check_modality
     from jacreg.methods import _contrast_judged
 
     for name in ("phantom_rot10", "histology_stains"):  # one contrast; a map that explains little
         reference, matching = (image / 255.0 for image in _pair(name, 64)[:2])
-        judged = _contrast_judged(reference, matching, None, None)
+        judged = _contrast_judged(reference, matching, None, None,
+                                  check_modality(reference, matching))
         assert judged[0] is reference and judged[1] is matching
     import jacreg
 
     metrics = jacreg.register(reference, matching, {"stop.max_iterations": 5}).metrics
     assert metrics["prealign_contrast_mapped"] is False  # the two stains: the map was refused
+
+
+@pytest.mark.parametrize("kind", ["auto", "rigid"])
+def test_run_log_says_when_the_pre_alignment_was_estimated_on_the_mapped_image(kind, tmp_path):
+    from jacreg.config import resolve
+    from jacreg.run import run_experiment
+
+    folder = SAMPLES / "32" / "phantom_rot10_nonmonotone"
+    config = resolve({"reference": str(folder / "reference.png"),
+                      "matching": str(folder / "matching.png"), "prealign": kind,
+                      "stop.max_iterations": 3, "output.pictures": "none"})
+    out, result = run_experiment(config, tmp_path / "run", progress=False)
+    assert result.prealign_contrast_mapped
+    lines = [line for line in (out / "run.log").read_text().splitlines()
+             if "mapped to the reference's contrast" in line]
+    assert len(lines) == 1 and f"prealign {kind}: kept rigid" in lines[0]

@@ -311,7 +311,8 @@ def test_diverged_points_are_one_line_and_a_summary_column(tmp_path, monkeypatch
     assert result.exit_code == 0, result.output
     lines = [line for line in result.output.splitlines() if line]
     assert lines == [f"jacreg: warning: 2 of 2 grid points made the images less similar than "
-                     f"not moving (diverged in summary.csv), e.g. {lines[0].rsplit(' ', 1)[1]}"]
+                     "not moving or left their edges unaligned (diverged in summary.csv; each "
+                     f"run.log says which), e.g. {lines[0].rsplit(' ', 1)[1]}"]
     assert [row["diverged"] for row in read_summary(tmp_path / "out")] == ["True", "True"]
     assert (tmp_path / "out" / "index.html").is_file()
 

@@ -167,7 +167,8 @@ TWO_CONTRASTS: dict[str, object] = {
 #: 0.39): their small motions are lost in the cycles at blur 16-8. The two-stain pair wants
 #: more blur (64 / 128 / 256 px 0.73 / 0.57 / 0.71 -> 0.75 / 0.71 / 0.84). Blur 4 / 6 give
 #: 0.368 / 0.367 on the 23, 7 gives 0.381 (stains 1.02 at 64 px); ``diverged`` fires on the
-#: same pairs (the stains; 5 of the 36, whose errors are 0.01-1.0).
+#: same pairs (the stains; 5 of the 36, whose errors are 0.01-1.0; 1 of them since the
+#: counterpart rule of :func:`edge_agreement`).
 TWO_CONTRASTS_BLUR = 5
 
 
@@ -310,6 +311,11 @@ CONTRAST_MAP_BINS = 16
 #: other's, and the mapped image would be nearly flat.
 CONTRAST_MAP_MIN_EXPLAINED = 0.5
 
+#: :func:`contrast_mapped` gives up on fewer pixels than this (32 per bin): on a handful of
+#: pixels 16 bin means "explain" most of any image's variance (4 x 4 noise passed the
+#: explained-fraction test 88 % of the time, 8 x 8 unrelated smooth images 57 %).
+CONTRAST_MAP_MIN_PIXELS = 32 * CONTRAST_MAP_BINS
+
 
 def contrast_mapped(reference: np.ndarray, matching: np.ndarray,
                     reference_mask: np.ndarray | None = None,
@@ -337,8 +343,9 @@ def contrast_mapped(reference: np.ndarray, matching: np.ndarray,
     -------
     ndarray, shape (H, W), float64, or None
         The mapped matching image; None when the map explains less than
-        :data:`CONTRAST_MAP_MIN_EXPLAINED` of the reference's variance (or either
-        image is flat), so that a poor map never replaces the image.
+        :data:`CONTRAST_MAP_MIN_EXPLAINED` of the reference's variance, when fewer
+        than :data:`CONTRAST_MAP_MIN_PIXELS` pixels count, or when either image is
+        flat, so that a poor map never replaces the image.
     """
     ref, mat = _smoothed(reference), _smoothed(matching)
     inside = np.ones(ref.shape, bool)
@@ -346,7 +353,7 @@ def contrast_mapped(reference: np.ndarray, matching: np.ndarray,
         if mask is not None:
             inside &= mask
     ref, mat = ref[inside].astype(np.float64), mat[inside].astype(np.float64)
-    if ref.size == 0 or np.ptp(mat) == 0 or ref.var() <= 0:
+    if ref.size < CONTRAST_MAP_MIN_PIXELS or np.ptp(mat) == 0 or ref.var() <= 0:
         return None
     low, high = float(mat.min()), float(mat.max())
     width = (high - low) / CONTRAST_MAP_BINS

@@ -30,9 +30,9 @@ from ..core import prealign
 from ..core.masks import as_mask, fill_outside
 from ..core.modality import (
     MISMATCH_LIMIT,
+    ModalityCheck,
     check_modality,
     contrast_mapped,
-    intensity_mismatch,
 )
 from ..errors import ConfigError, ImageError, JacregWarning
 from ..io import check_field, check_mask, check_pair
@@ -138,10 +138,8 @@ def _checked_mask(mask: np.ndarray | None, shape: tuple[int, int], which: str
     return as_mask(check_mask(mask, shape, f"{which}_mask", f"the {which} image"))
 
 
-def _prealign_models(reference: np.ndarray, matching: np.ndarray, kind: str,
-                     reference_mask: np.ndarray | None,
-                     matching_mask: np.ndarray | None) -> str:
-    """The models the guard tries for ``prealign: kind``.
+def _prealign_models(kind: str, check: ModalityCheck | None) -> str:
+    """The models the guard tries for ``prealign: kind`` (``check``: the pair's; auto needs it).
 
     ``auto`` tries a scale (``similarity``) only on a pair whose intensity
     distributions agree (:func:`jacreg.core.modality.intensity_mismatch`, which does not
@@ -151,13 +149,12 @@ def _prealign_models(reference: np.ndarray, matching: np.ndarray, kind: str,
     """
     if kind != "auto":
         return kind
-    mismatch = intensity_mismatch(reference, matching, reference_mask, matching_mask)
-    return "auto" if mismatch < MISMATCH_LIMIT else "rigid"
+    return "auto" if check.mismatch < MISMATCH_LIMIT else "rigid"
 
 
 def _contrast_judged(reference: np.ndarray, matching: np.ndarray,
-                     reference_mask: np.ndarray | None,
-                     matching_mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+                     reference_mask: np.ndarray | None, matching_mask: np.ndarray | None,
+                     check: ModalityCheck) -> tuple[np.ndarray, np.ndarray]:
     """The pair the pre-alignment is estimated and guarded on (``prealign_contrast_map``).
 
     On a pair of two contrasts (:func:`jacreg.core.modality.check_modality`) the
@@ -168,7 +165,7 @@ def _contrast_judged(reference: np.ndarray, matching: np.ndarray,
     ``phantom_rot10_nonmonotone`` the guard kept no model (EPE ratio 0.76), on the
     mapped pair it keeps the rigid fit (0.12).
     """
-    if check_modality(reference, matching, reference_mask, matching_mask).same_contrast:
+    if check.same_contrast:
         return reference, matching
     mapped = contrast_mapped(reference, matching, reference_mask, matching_mask)
     return (reference, matching) if mapped is None else (reference, mapped)
@@ -209,10 +206,13 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     """
     started = time.perf_counter()
     filled = fill_outside(reference, reference_mask), fill_outside(matching, matching_mask)
-    models = _prealign_models(*filled, config.prealign, reference_mask, matching_mask)
+    # one modality check of the filled pair serves both choices below
+    check = (check_modality(*filled, reference_mask, matching_mask)
+             if config.prealign == "auto" or config.prealign_contrast_map else None)
+    models = _prealign_models(config.prealign, check)
     judged = filled
     if config.prealign_contrast_map:
-        judged = _contrast_judged(*filled, reference_mask, matching_mask)
+        judged = _contrast_judged(*filled, reference_mask, matching_mask, check)
     mapped = judged[1] is not filled[1]
     guarded = prealign.guarded_estimate(*judged, models)
     if guarded.rejected and config.prealign != "auto":

@@ -314,7 +314,8 @@ def _summary_line(metrics: dict[str, Any]) -> str:
         if key in metrics:
             parts.append(f"{key} {_fmt(metrics[key])}")
     warning = ('<p class="note">diverged: the registration made the images less similar '
-               "than not moving.</p>") if metrics.get("diverged") else ""
+               "than not moving, or did not align their edges (run.log says which).</p>"
+               ) if metrics.get("diverged") else ""
     return f"<p>{', '.join(parts)}</p>{warning}\n" if parts else warning
 
 
