@@ -650,6 +650,12 @@ SCALING_METHODS = {"jacreg default": {}, "simpleitk-demons": {"method": "simplei
                    "opencv-dis": {"method": "opencv-dis"}}
 #: Iterations per cycle of the memory runs (the peak does not grow with the count).
 SCALING_MEMORY_CAP = 2
+#: Rounds of the scaling runs up to :data:`SCALING_REPEAT_UP_TO` px (each round runs every
+#: method once, in turn) and of the whole commands; the tables give each one's median. On
+#: this 2-core machine one run's time varies by 10-30 % with the load (the 256 px command
+#: took 2.1-3.6 s in six rounds), more than the margins these targets are decided by.
+TIMING_ROUNDS = 3
+SCALING_REPEAT_UP_TO = 512
 
 
 def _photo(size: int) -> np.ndarray:
@@ -733,18 +739,25 @@ def run_scaling(sizes: tuple[int, ...]) -> list[dict[str, Any]]:
     for size in sizes:
         ref, mat, truth = scaling_pair(size)
         row: dict[str, Any] = {"size": size}
-        for name, overrides in SCALING_METHODS.items():
-            started = time.perf_counter()
-            try:
-                metrics = jacreg.register(ref, mat, overrides, ground_truth=truth).metrics
-            except Exception as exc:  # noqa: BLE001 - e.g. SimpleITK missing
-                row[name] = {"error": f"{type(exc).__name__}: {exc}"}
-                continue
-            row[name] = {"wall_time_s": time.perf_counter() - started,
-                         "epe_ratio": metrics.get("epe_ratio"),
-                         "iterations": metrics.get("iterations")}
-            log(f"scaling {size} px {name}: {row[name]['wall_time_s']:.2f} s, "
-                f"EPE ratio {_fmt(row[name]['epe_ratio'])}")
+        times: dict[str, list[float]] = {name: [] for name in SCALING_METHODS}
+        rounds = TIMING_ROUNDS if size <= SCALING_REPEAT_UP_TO else 1
+        for _ in range(rounds):  # every method once per round, so each sees the same load
+            for name, overrides in SCALING_METHODS.items():
+                if row.get(name, {}).get("error"):
+                    continue
+                started = time.perf_counter()
+                try:
+                    metrics = jacreg.register(ref, mat, overrides, ground_truth=truth).metrics
+                except Exception as exc:  # noqa: BLE001 - e.g. SimpleITK missing
+                    row[name] = {"error": f"{type(exc).__name__}: {exc}"}
+                    continue
+                times[name].append(time.perf_counter() - started)
+                row[name] = {"wall_time_s": float(np.median(times[name])),
+                             "wall_times_s": list(times[name]), "rounds": len(times[name]),
+                             "epe_ratio": metrics.get("epe_ratio"),
+                             "iterations": metrics.get("iterations")}
+                log(f"scaling {size} px {name}: {times[name][-1]:.2f} s, "
+                    f"EPE ratio {_fmt(row[name]['epe_ratio'])}")
         row["bytes_per_node"] = _peak_bytes_per_node(ref, mat)
         rows.append(row)
     return rows
@@ -775,13 +788,16 @@ def whole_command(size: int) -> dict[str, Any]:
         (folder / "run.yaml").write_text(
             "reference: reference.png\nmatching: matching.png\nground_truth: field.npy\n",
             encoding="utf-8")
-        for name, extra in (("jacreg default", []),
-                            ("simpleitk-demons", ["--set", "method=simpleitk-demons"])):
-            command = [jacreg_bin, "run", str(folder / "run.yaml"), "-o",
-                       str(folder / name.replace(" ", "-")), "-q", *extra]
-            times[name] = _command_seconds(command)
-            log(f"whole command {size} px {name}: {times[name]:.2f} s")
-    return {"size": size, "times": times}
+        rounds: dict[str, list[float]] = {}
+        for round_ in range(TIMING_ROUNDS):  # the two commands in turn, each round
+            for name, extra in (("jacreg default", []),
+                                ("simpleitk-demons", ["--set", "method=simpleitk-demons"])):
+                command = [jacreg_bin, "run", str(folder / "run.yaml"), "-o",
+                           str(folder / f"{name.replace(' ', '-')}-{round_}"), "-q", *extra]
+                rounds.setdefault(name, []).append(_command_seconds(command))
+                log(f"whole command {size} px {name}: {rounds[name][-1]:.2f} s")
+        times = {name: float(np.median(values)) for name, values in rounds.items()}
+    return {"size": size, "times": times, "rounds": rounds}
 
 
 def startup_times() -> dict[str, float]:
@@ -838,7 +854,9 @@ def scaling_section(data: dict[str, Any]) -> list[str]:
              f"sample photograph resized to each size, under the elastic field of "
              f"`samples/make_samples.py` (maximum {100 * 2.0 / 32:.2f} % of the side) and a "
              f"rotation of {SCALING_ANGLE:g} degrees. Each method with its defaults, one after "
-             "the other in this process (all cores to each); wall time of `jacreg.register`. "
+             "the other in this process (all cores to each); wall time of `jacreg.register`, "
+             f"the median of {TIMING_ROUNDS} rounds (each method once per round) up to "
+             f"{SCALING_REPEAT_UP_TO} px, one round above. "
              "Memory: tracemalloc's peak (numpy buffers and Python objects allocated during "
              f"the call, OpenCV's scratch excepted) of a default run capped at "
              f"{SCALING_MEMORY_CAP} iterations per cycle, per node.", ""]
@@ -857,9 +875,13 @@ def scaling_section(data: dict[str, Any]) -> list[str]:
         lines += ["", f"### The whole `jacreg run` command ({command['size']} px)", "",
                   "A fresh process per command (start-up, reading, the run, every picture and "
                   "the report), the scaling pair of that size; the second row is the same "
-                  "command with `--set method=simpleitk-demons`.", ""]
-        lines += table(["command", "wall s"],
-                       [[name, f"{value:.2f}"] for name, value in command["times"].items()])
+                  "command with `--set method=simpleitk-demons`. The two commands in turn, "
+                  f"{TIMING_ROUNDS} rounds: the median and each round's time.", ""]
+        rounds = command.get("rounds", {})
+        lines += table(["command", "wall s (median)", "rounds s"],
+                       [[name, f"{value:.2f}",
+                         " / ".join(f"{t:.2f}" for t in rounds.get(name, [value]))]
+                        for name, value in command["times"].items()])
     startup = data.get("startup")
     if startup:
         lines += ["", "### Start-up", "",
