@@ -89,11 +89,15 @@ def _registration_run(setting: str, base: dict, entry: dict) -> dict:
         row = bench.quality_run(setting, {**base, "prealign": setting}, entry, None)
         if setting == "auto":  # the kept model: the guard alone, cheap
             from jacreg.core.modality import check_modality
-            from jacreg.methods import _prealign_models  # the models auto tries for this pair
+            from jacreg.methods import _contrast_judged, _prealign_models
 
+            # as register decides: the models auto tries for this pair, judged on the
+            # contrast-mapped pair where the map applies
             reference, matching = (image / 255.0 for image in bench.load_sample(entry)[:2])
-            models = _prealign_models("auto", check_modality(reference, matching))
-            row["kept"] = prealign.guarded_estimate(reference, matching, models).kept
+            check = check_modality(reference, matching)
+            judged = _contrast_judged(reference, matching, None, None, check)
+            row["kept"] = prealign.guarded_estimate(*judged,
+                                                    _prealign_models("auto", check)).kept
     return {**row, "set": entry["set"]}
 
 
