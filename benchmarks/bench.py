@@ -144,6 +144,9 @@ SPEED_OVERRIDES: dict[str, Any] = {
     "preprocess.blur.count": 2,
     "stop.patience": 1_000_000,
     "stop.tol": 0.0,
+    # the net-motion rule (default on) ended these runs after about 6 iterations, so the cycle's
+    # set-up counted as a third of each "iteration"
+    "stop.net_tol": 0.0,
 }
 
 MODES = ("global", "local-rigid", "local-non-rigid")

@@ -149,6 +149,11 @@ def test_the_records_median_is_numpys(size):
             values[rng.random(size) < 0.2] = 0.5  # ties
             assert median_of(values) == float(np.median(values))
             assert median_of(values.reshape(1, -1)) == float(np.median(values))
+            for zeros in (0.3, 0.5, 0.9):  # the flat pixels' determinants: a block of zeros
+                some = values.copy()
+                some[rng.random(size) < zeros] = 0.0
+                assert median_of(some) == float(np.median(some))
+                assert median_of(np.abs(some)) == float(np.median(np.abs(some)))
     with_nan = np.arange(7, dtype=np.float32)
     with_nan[2] = np.nan
     assert np.isnan(median_of(with_nan))
@@ -196,3 +201,15 @@ def test_quiet_levels_count_downsampled_cycles_and_the_thesis_pins_them_off(smoo
     assert skip_ahead(1, 1) and not skip_ahead(None, 1)  # full size: on to the last cycle
     assert resolve({}, {}).multiscale.skip_quiet_levels is True
     assert resolve({"preset": "thesis"}, {}).multiscale.skip_quiet_levels is False
+
+
+def test_the_records_median_is_numpys_with_blocks_of_zeros_and_ties():
+    from jacreg.core.optimizer import median_of
+
+    rng = np.random.default_rng(7)
+    for size in range(1, 40):
+        for trial in range(60):
+            values = rng.integers(-3, 4, size).astype(np.float32 if trial % 2 else np.float64)
+            if trial % 3 == 0:
+                values = np.abs(values)  # |det|: no negatives, the zeros first
+            assert median_of(values) == float(np.median(values)), values
