@@ -159,3 +159,18 @@ def test_the_difference_gradient_exerts_no_force_outside_a_reference_mask():
     result = evaluate(fields, nodes, identity_positions(reference.shape), config)
     assert np.all(result.direction[:, 17:] == 0.0)  # both samples at +-0.5 px read outside
     assert np.count_nonzero(result.direction[:, :15].any(axis=-1)) > 100
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 10, 11, 1024, 65537])
+def test_the_step_scale_percentile_is_numpys(size):
+    from jacreg.core.optimizer import percentile_of
+
+    rng = np.random.default_rng(size)
+    for trial in range(20):
+        values = (rng.random(size) * rng.random()).astype(np.float32)
+        if trial % 2:
+            values = np.round(values * 10) / np.float32(10)  # ties
+        for percentile in (0.0, 10.0, 33.3, 50.0, 90.0, 99.0, 100.0):
+            expected = np.float32(np.percentile(values, percentile))
+            np.testing.assert_allclose(percentile_of(values, percentile), expected,
+                                       rtol=2e-7, atol=0)

@@ -65,10 +65,28 @@ def strength_weight(strength: np.ndarray, active: np.ndarray, percentile: float)
     values = values[values > 0]
     if values.size == 0:
         return np.ones_like(strength)
-    scale = np.float32(np.percentile(values, percentile))
+    scale = percentile_of(values, percentile)
     if not scale > 0:
         return np.ones_like(strength)
     return np.minimum(strength / scale, np.float32(1.0))
+
+
+def percentile_of(values: np.ndarray, percentile: float) -> np.float32:
+    """``np.percentile(values, percentile)`` (linear), to float32 rounding, from one partition.
+
+    The two order statistics around the virtual index ``(n - 1) q / 100`` are the
+    partition's element there and the smallest above it (NumPy partitions around
+    both, and its general quantile machinery cost 0.86 ms per call on 65 536 nodes
+    against 0.10 ms here: 7 % of a default 256 px run, one call per iteration).
+    ``values`` is 1-D and not empty.
+    """
+    index = (values.size - 1) * (float(percentile) / 100.0)
+    below = min(int(np.floor(index)), values.size - 1)
+    part = np.partition(values, below)
+    lower = np.float64(part[below])
+    upper = np.float64(part[below + 1:].min()) if below + 1 < values.size else lower
+    fraction = index - below
+    return np.float32(lower + (upper - lower) * fraction)
 
 
 def gradient_step(
