@@ -220,7 +220,7 @@ DIVERGED_NCC = 0.01
 DIVERGED_MI = 0.02
 
 #: ``diverged``: the warped image's edges run along the reference's less than this
-#: (:func:`jacreg.core.modality.edge_alignment`) and share fewer of their edges than
+#: (:func:`jacreg.core.modality.edge_agreement`) and share fewer of their edges than
 #: :data:`EDGES_SHARED`. Measured with the defaults at 32-128 px (``docs/diverged_measure.py``):
 #: at least 0.95 on every bundled sample registered to an EPE ratio below 0.3 (Gaussian noise
 #: up to 0.05 included), but 0.88-0.92 on 4 of the 36 large-motion pairs in another contrast

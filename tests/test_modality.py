@@ -172,7 +172,10 @@ def test_the_thesis_preset_pins_the_intensity_term_off():
 
 
 def test_edge_alignment_is_invariant_to_the_contrast_and_drops_with_a_shift():
-    from jacreg.core.modality import edge_alignment
+    from jacreg.core.modality import edge_agreement
+
+    def edge_alignment(reference, other):
+        return edge_agreement(reference, other)[0]
 
     reference, matching, _ = _sample(64, "photo_translation")
     value = edge_alignment(reference, reference)

@@ -204,7 +204,7 @@ GRADIENT_STRUCTURE_ALONE: dict[str, object] = {
 #: :data:`TWO_CONTRASTS`).
 GRADIENT_STRUCTURE_BLUR = 16
 
-#: Blur (px) of both images before :func:`edge_alignment` (noise and aliasing weigh less).
+#: Blur (px) of both images before :func:`edge_agreement` (noise and aliasing weigh less).
 ALIGNMENT_SIGMA = 1.0
 
 
@@ -222,11 +222,6 @@ def _gradient_terms(reference: np.ndarray, other: np.ndarray, mask: np.ndarray |
     return inner.ravel(), ref_norm.ravel(), oth_norm.ravel()
 
 
-def _alignment(inner: np.ndarray, ref_norm: np.ndarray, oth_norm: np.ndarray) -> float:
-    total = float((ref_norm * oth_norm).sum(dtype=np.float64))
-    return float(inner.sum(dtype=np.float64)) / total if total > 1e-20 else float("nan")
-
-
 #: The soft floor of :func:`edge_agreement`'s counterpart share: a gradient counts as an
 #: edge by ``|g|^2 / (|g|^2 + eps^2)``, ``eps`` this fraction of the image's mean gradient
 #: norm (over the mask). A plateau, measured on the images of ``docs/diverged_measure.py``'s
@@ -235,34 +230,15 @@ def _alignment(inner: np.ndarray, ref_norm: np.ndarray, oth_norm: np.ndarray) ->
 COUNTERPART_EPS = 0.5
 
 
-def edge_alignment(reference: np.ndarray, other: np.ndarray,
-                   mask: np.ndarray | None = None) -> float:
-    """How parallel the two images' edges run: ``sum <gR, gO>^2 / sum |gR|^2 |gO|^2``.
-
-    The gradient-weighted mean of ``cos^2`` of the angle between the two
-    gradients (both images blurred by :data:`ALIGNMENT_SIGMA`): 1 where every
-    edge of one runs along an edge of the other, whatever the contrasts (sign
-    and scale of either image drop out); about 0.5-0.65 for unrelated images.
-
-    Parameters
-    ----------
-    reference, other : ndarray, shape (H, W)
-    mask : ndarray of bool, shape (H, W), optional
-        The pixels counted (e.g. those the deformed mesh covers).
-
-    Returns
-    -------
-    float
-        NaN when the two images share no gradient (nothing to judge).
-    """
-    return _alignment(*_gradient_terms(reference, other, mask))
-
-
 def edge_agreement(reference: np.ndarray, other: np.ndarray,
                    mask: np.ndarray | None = None) -> tuple[float, float]:
-    """:func:`edge_alignment` and the share of each image's edges the other one shares.
+    """How parallel the two images' edges run, and the share of each one's edges the other shares.
 
-    The alignment weighs every pixel by ``|gR|^2 |gO|^2``, so edges of one image
+    The alignment ``sum <gR, gO>^2 / sum |gR|^2 |gO|^2`` is the gradient-weighted
+    mean of ``cos^2`` of the angle between the two gradients (both images blurred
+    by :data:`ALIGNMENT_SIGMA`): 1 where every edge of one runs along an edge of
+    the other, whatever the contrasts (sign and scale of either image drop out).
+    It weighs every pixel by ``|gR|^2 |gO|^2``, so edges of one image
     where the other is flat do not count: a warp that slides some edges of a
     textured image onto the few edges of an unrelated smooth one raises it to
     about 0.9, as high as a well registered pair of a non-monotone contrast
@@ -284,12 +260,14 @@ def edge_agreement(reference: np.ndarray, other: np.ndarray,
     Returns
     -------
     alignment, counterpart : float
-        The first as :func:`edge_alignment`; both NaN when either image has no
-        gradient on the mask. The counterpart share is in [0, 1] (1 only for
-        images whose edges are all strong and parallel).
+        The alignment is NaN when the two images share no gradient (nothing to
+        judge); both are NaN when either image has no gradient on the mask. The
+        counterpart share is in [0, 1] (1 only for images whose edges are all
+        strong and parallel).
     """
     inner, ref_norm, oth_norm = _gradient_terms(reference, other, mask)
-    alignment = _alignment(inner, ref_norm, oth_norm)
+    shared = float((ref_norm * oth_norm).sum(dtype=np.float64))
+    alignment = float(inner.sum(dtype=np.float64)) / shared if shared > 1e-20 else float("nan")
     ref_total = float(ref_norm.sum(dtype=np.float64))
     oth_total = float(oth_norm.sum(dtype=np.float64))
     if ref_total <= 1e-20 or oth_total <= 1e-20:

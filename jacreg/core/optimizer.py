@@ -76,8 +76,9 @@ def percentile_of(values: np.ndarray, percentile: float) -> np.float32:
 
     The two order statistics around the virtual index ``(n - 1) q / 100`` are the
     partition's element there and the smallest above it (NumPy partitions around
-    both, and its general quantile machinery cost 0.86 ms per call on 65 536 nodes
-    against 0.10 ms here: 7 % of a default 256 px run, one call per iteration).
+    both, and its general quantile machinery cost 0.86 ms per call on 65 536 random
+    values against 0.10 ms here; one call per iteration: a default 256 / 512 px run
+    took 1.077 / 2.66 s before and 1.071 / 2.57 s after, within the noise).
     ``values`` is 1-D and not empty.
     """
     index = (values.size - 1) * (float(percentile) / 100.0)
