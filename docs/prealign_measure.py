@@ -88,16 +88,12 @@ def _registration_run(setting: str, base: dict, entry: dict) -> dict:
         warnings.simplefilter("ignore")  # the guard's "kept ..." and "less similar" lines
         row = bench.quality_run(setting, {**base, "prealign": setting}, entry, None)
         if setting == "auto":  # the kept model: the guard alone, cheap
-            from jacreg.core.modality import check_modality
-            from jacreg.methods import _contrast_judged, _prealign_models
+            from jacreg.methods import as_config, prealign_inputs  # as register decides
 
-            # as register decides: the models auto tries for this pair, judged on the
-            # contrast-mapped pair where the map applies
             reference, matching = (image / 255.0 for image in bench.load_sample(entry)[:2])
-            check = check_modality(reference, matching)
-            judged = _contrast_judged(reference, matching, None, None, check)
-            row["kept"] = prealign.guarded_estimate(*judged,
-                                                    _prealign_models("auto", check)).kept
+            judged, models = prealign_inputs(reference, matching,
+                                             as_config({**base, "prealign": "auto"}))
+            row["kept"] = prealign.guarded_estimate(*judged, models).kept
     return {**row, "set": entry["set"]}
 
 

@@ -171,6 +171,26 @@ def _contrast_judged(reference: np.ndarray, matching: np.ndarray,
     return (reference, matching) if mapped is None else (reference, mapped)
 
 
+def prealign_inputs(reference: np.ndarray, matching: np.ndarray, config: RunConfig,
+                    reference_mask: np.ndarray | None = None,
+                    matching_mask: np.ndarray | None = None
+                    ) -> tuple[tuple[np.ndarray, np.ndarray], str]:
+    """The pair the pre-alignment is estimated and guarded on, and the models it tries.
+
+    ``(judged pair, models)`` for :func:`jacreg.core.prealign.guarded_estimate`: the
+    pair itself or its contrast-mapped version (:func:`_contrast_judged`, with
+    ``prealign_contrast_map``), and ``config.prealign`` with ``auto`` settled by
+    :func:`_prealign_models`. One modality check of the pair serves both choices.
+    """
+    check = (check_modality(reference, matching, reference_mask, matching_mask)
+             if config.prealign == "auto" or config.prealign_contrast_map else None)
+    models = _prealign_models(config.prealign, check)
+    judged = (reference, matching)
+    if config.prealign_contrast_map:
+        judged = _contrast_judged(reference, matching, reference_mask, matching_mask, check)
+    return judged, models
+
+
 def _settle(result: Registration, config: RunConfig, kept: str) -> None:
     """Give the elastic stage's ``result`` the run's own ``config`` and the model ``kept``.
 
@@ -206,13 +226,7 @@ def _prealigned(reference: np.ndarray, matching: np.ndarray, config: RunConfig, 
     """
     started = time.perf_counter()
     filled = fill_outside(reference, reference_mask), fill_outside(matching, matching_mask)
-    # one modality check of the filled pair serves both choices below
-    check = (check_modality(*filled, reference_mask, matching_mask)
-             if config.prealign == "auto" or config.prealign_contrast_map else None)
-    models = _prealign_models(config.prealign, check)
-    judged = filled
-    if config.prealign_contrast_map:
-        judged = _contrast_judged(*filled, reference_mask, matching_mask, check)
+    judged, models = prealign_inputs(*filled, config, reference_mask, matching_mask)
     mapped = judged[1] is not filled[1]
     guarded = prealign.guarded_estimate(*judged, models)
     if guarded.rejected and config.prealign != "auto":
