@@ -46,6 +46,26 @@ def test_recovers_a_known_similarity(angle, scale):
     assert _interior_epe(matrix, prealign.affine_field(truth, reference.shape)) <= 0.3
 
 
+def test_a_large_image_is_refined_on_levels_up_to_the_finest_side_only(monkeypatch):
+    reference, _, _ = _pair("photo_translation", 128)
+    reference = cv2.resize(reference.astype(np.float32), (1024, 1024),
+                           interpolation=cv2.INTER_CUBIC)
+    truth = prealign.similarity_matrix(4.0, 1.0, (6.0, -5.0), reference.shape)
+    sides = []
+    solve = prealign._ecc
+
+    def recorded(ref, *args):
+        sides.append(max(ref.shape))
+        return solve(ref, *args)
+
+    monkeypatch.setattr(prealign, "_ecc", recorded)
+    matrix = prealign.estimate(reference, _moved(reference, truth), "rigid")
+    assert max(sides) == prealign.ECC_FINEST_SIDE  # refined there, and on nothing larger
+    # scaled up from the 256 px level, within 0.02 px at 1024 px (measured 0.005; refining
+    # down to 128 px only gave 0.02, down to 32 px 0.7)
+    assert _interior_epe(matrix, prealign.affine_field(truth, reference.shape)) <= 0.02
+
+
 @pytest.mark.parametrize("name", ["phantom_rot30_scale095", "phantom_rot45_scale110",
                                   "photo_rot25_scale090", "photo_rot40_scale105"])
 def test_large_rotation_samples_are_recovered(name):

@@ -99,6 +99,14 @@ _ECC_MOTION = {
 COARSEST_SIDE = 32
 #: Longest side (px) of the pyramid level that phase correlation runs on.
 PHASE_SIDE = 256
+#: Longest side (px) of the finest pyramid level ECC refines on (:func:`estimate`); larger
+#: images have their translation scaled up from there. The 512 px level cost more than all
+#: the coarser ones together (its three models' ECC 129 of 206 ms on the 512 px scaling
+#: pair) for sub-pixel changes that the elastic stage makes anyway: with 256 instead of
+#: 512 the pre-alignment of the 512 / 1024 / 2048 px scaling pairs took 0.11 / 0.12 / 0.20 s
+#: instead of 0.19-0.26 / 0.27 / 0.50 s, and their registrations' EPE ratio went
+#: 0.0049 -> 0.0050, 0.0046 -> 0.0047 and stayed 0.0056. Images up to 256 px are unchanged.
+ECC_FINEST_SIDE = 256
 #: Rotation step (degrees) of the starts of ``method="multistart"``.
 START_STEP = 30
 #: Angle samples of the log-polar spectra (over 360 degrees).
@@ -243,7 +251,7 @@ def identity() -> np.ndarray:
 
 def estimate(reference: np.ndarray, matching: np.ndarray, kind: str = "similarity", *,
              method: str = "multistart", on: str = "gradient", iterations: int = 100,
-             finest_side: int = 512) -> np.ndarray:
+             finest_side: int = ECC_FINEST_SIDE) -> np.ndarray:
     """Estimate the global transform from reference pixels to matching pixels.
 
     Parameters
