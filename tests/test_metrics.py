@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from jacreg.core.mesh import Rendering, fold_fraction, identity_positions
-from jacreg.core.metrics import endpoint_error, entropy, map_jacobian_min, mutual_information
+from jacreg.core.metrics import (endpoint_error, entropy, joint_histogram, map_jacobian_min,
+                                 mutual_information)
 from jacreg.methods import as_config
 from jacreg.result import CycleSummary, Registration, compute_metrics
 
@@ -65,6 +66,20 @@ def test_mutual_information_with_itself_is_the_entropy():
     image = np.random.default_rng(1).uniform(size=(40, 40)) ** 2
     assert mutual_information(image, image) == pytest.approx(entropy(image), rel=1e-12)
     assert entropy(image) > 0
+
+
+@pytest.mark.parametrize("bins", [4, 16, 32, 255])
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_joint_histogram_counts_as_numpy_histogram2d(bins, dtype):
+    # the values on every edge and one step either side of it, where rounding of the
+    # scaled value alone would put some in the neighbouring bin; outside values and NaN
+    rng = np.random.default_rng(bins)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    values = np.concatenate([rng.random(5000), edges, np.nextafter(edges, 2.0),
+                             np.nextafter(edges, -1.0), [np.nan, -0.25, 1.5, 0.0, 1.0]])
+    a, b = values.astype(dtype), rng.permutation(values).astype(dtype)
+    expected, _, _ = np.histogram2d(a, b, bins=bins, range=[[0.0, 1.0], [0.0, 1.0]])
+    np.testing.assert_array_equal(joint_histogram(a, b, bins), expected)
 
 
 def test_fold_fraction_counts_the_flipped_triangles_exactly():
