@@ -4,8 +4,13 @@ import numpy as np
 import pytest
 
 from jacreg.core.mesh import Rendering, fold_fraction, identity_positions
-from jacreg.core.metrics import (endpoint_error, entropy, joint_histogram, map_jacobian_min,
-                                 mutual_information)
+from jacreg.core.metrics import (
+    endpoint_error,
+    entropy,
+    joint_histogram,
+    map_jacobian_min,
+    mutual_information,
+)
 from jacreg.methods import as_config
 from jacreg.result import CycleSummary, Registration, compute_metrics
 
