@@ -40,7 +40,7 @@ def test_import_jacreg_leaves_the_heavy_packages_unimported(kernels):
     assert _imported_after(code, kernels) == set()
 
 
-def test_fill_outside_imports_scipy_on_use_and_fills_from_the_nearest_inside_pixel():
+def test_fill_outside_fills_from_the_nearest_inside_pixel():
     image = np.arange(16.0).reshape(4, 4)
     inside = np.zeros((4, 4), dtype=bool)
     inside[1:3, 1:3] = True
@@ -50,17 +50,37 @@ def test_fill_outside_imports_scipy_on_use_and_fills_from_the_nearest_inside_pix
     assert filled[0, 2] == image[1, 2] and filled[2, 3] == image[2, 2]
 
 
-def test_label_regions_imports_scipy_on_use_and_counts_as_opencv():
-    rng = np.random.default_rng(3)
-    classes = rng.integers(-1, 2, size=(12, 12)).astype(np.int8)
+@pytest.mark.parametrize("seed", [3, 4])
+def test_label_regions_numbers_the_regions_as_scipy_does(seed):
+    # OpenCV labels them now (no scipy import in a run): the same regions with the same ids
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    classes = rng.integers(-1, 2, size=(40, 33)).astype(np.int8)
     labels, count = nullset.label_regions(classes)
-    assert count == nullset.count_regions(classes)
-    assert labels.min() == 1 and labels.max() == count
+    expected, total = np.zeros(classes.shape, np.int32), 0
+    for value in (-1, 0, 1):
+        lab, n = ndimage.label(classes == value, structure=np.ones((3, 3), bool))
+        expected[lab > 0] = lab[lab > 0] + total
+        total += n
+    np.testing.assert_array_equal(labels, expected)
+    assert count == total == nullset.count_regions(classes)
+
+
+def test_a_registration_imports_no_scipy():
+    # the fill of render and masks and the regions of nodes.npz use OpenCV: scipy.ndimage cost a run
+    # about 0.3 s of import
+    code = ("import numpy as np, jacreg; y, x = np.mgrid[0:48, 0:48]; "
+            "ref = np.exp(-((x - 23) ** 2 + (y - 24) ** 2) / 60.0); "
+            "mat = np.exp(-((x - 25) ** 2 + (y - 23) ** 2) / 60.0); "
+            "r = jacreg.register(ref, mat); assert not r.rendering.covered.all(); "
+            "from jacreg.core.nullset import label_regions; label_regions(r.cycle_classes[-1])")
+    assert "scipy" not in _imported_after(code, None)
 
 
 def test_render_fills_uncovered_pixels_from_the_nearest_covered_one():
     # a mesh shrunk towards its centre leaves the border uncovered: the field there is
-    # the field of the nearest covered pixel (scipy's exact EDT, imported on use)
+    # the field of the nearest covered pixel (OpenCV's chamfer distance)
     positions = mesh.identity_positions((16, 16))
     centre = np.array([7.5, 7.5], dtype=positions.dtype)
     shrunk = (centre + (positions - centre) * 0.75).astype(positions.dtype)
@@ -71,3 +91,19 @@ def test_render_fills_uncovered_pixels_from_the_nearest_covered_one():
     assert np.isfinite(outer).all()
     # every uncovered value is one of the covered values (a copy, not an extrapolation)
     assert np.isin(outer[:, 0], inner[:, 0]).all() and np.isin(outer[:, 1], inner[:, 1]).all()
+
+
+def test_fill_outside_takes_an_inside_pixel_within_the_chamfer_error_of_the_nearest():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(5)
+    known = rng.random((60, 50)) < 0.02
+    rows, cols = np.mgrid[0:60, 0:50]
+    values = np.stack([cols, rows], axis=-1).astype(np.float32)  # each pixel's own position
+    filled = masks.fill_outside(values, known)
+    np.testing.assert_array_equal(filled[known], values[known])
+    assert known[filled[..., 1].astype(int), filled[..., 0].astype(int)].all()
+    taken = np.hypot(filled[..., 0] - cols, filled[..., 1] - rows)
+    exact = ndimage.distance_transform_edt(~known)
+    assert np.all(taken <= exact * 1.03 + 1e-6)  # the 5x5 mask's error is about 2 %
+    assert np.mean(taken <= exact + 1e-6) > 0.9  # mostly the very nearest one

@@ -42,26 +42,33 @@ def as_mask(mask: np.ndarray | None) -> np.ndarray | None:
 def fill_outside(image: np.ndarray, inside: np.ndarray | None) -> np.ndarray:
     """``image`` with each outside pixel replaced by the value of its nearest inside pixel.
 
+    Nearest by OpenCV's 5x5 chamfer approximation of the Euclidean distance
+    (``cv2.distanceTransformWithLabels``, within about 2 % of it). It replaced
+    scipy's exact transform, which a ``jacreg run`` imported for this alone (the
+    rendering's fill of the uncovered pixels): about 0.3 s of a 2.4 s command at 256 px.
+
     Parameters
     ----------
-    image : ndarray, shape (H, W)
+    image : ndarray, shape (H, W) or (H, W, C)
     inside : ndarray of bool, shape (H, W), or None
-        True inside; None returns ``image`` itself.
+        True inside, at least one pixel; None returns ``image`` itself.
 
     Returns
     -------
-    ndarray, shape (H, W)
+    ndarray, shape of ``image``
         A new array (the input is not changed); the inside pixels keep their values.
         The filled values depend on the inside pixels only, so whatever lay
         outside cannot reach the preprocessing.
     """
     if inside is None:
         return image
-    from scipy import ndimage  # on use: importing scipy costs `import jacreg` ~0.2 s
-
-    # for every pixel, the row and column of the nearest inside pixel (distance 0 inside)
-    _, (rows, cols) = ndimage.distance_transform_edt(~inside, return_indices=True)
-    return np.asarray(image)[rows, cols]
+    # every outside pixel gets the label of its nearest inside pixel; the labels number
+    # the inside pixels in raster order, as np.nonzero lists them
+    _, labels = cv2.distanceTransformWithLabels(
+        np.logical_not(inside).view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    rows, cols = np.nonzero(inside)
+    index = labels - 1
+    return np.asarray(image)[rows[index], cols[index]]
 
 
 def level_mask(inside: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray | None:

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from . import kernels
+from .masks import fill_outside
 from .sampling import as_complex, as_vectors, row_bands
 
 #: Intensity of reference pixels that no deformed triangle covers.
@@ -185,11 +186,7 @@ def render(matching: np.ndarray, positions: np.ndarray) -> Rendering:
     field[..., 0] -= np.arange(shape[1], dtype=np.float32)
     field[..., 1] -= np.arange(shape[0], dtype=np.float32)[:, None]
     if not covered.all() and covered.any():
-        from scipy import ndimage  # on use: importing scipy costs `import jacreg` ~0.2 s
-
-        iy, ix = ndimage.distance_transform_edt(~covered, return_distances=False,
-                                                return_indices=True)
-        field = field[iy, ix]
+        field = fill_outside(field, covered)
     elif not covered.any():
         field = np.zeros_like(field)
     return Rendering(warped=warped, field=field, covered=covered)

@@ -20,7 +20,6 @@ OFFSETS: tuple[tuple[int, int], ...] = (
     (0, 1), (1, 0), (1, 1), (1, -1),
     (0, -1), (-1, 0), (-1, -1), (-1, 1),
 )
-_EIGHT = np.ones((3, 3), dtype=bool)
 
 
 def sign_classes(det: np.ndarray, near_zero: float) -> np.ndarray:
@@ -118,12 +117,23 @@ def label_regions(classes: np.ndarray) -> tuple[np.ndarray, int]:
     count : int
         Number of regions over all three classes.
     """
-    from scipy import ndimage  # on use: importing scipy costs `import jacreg` ~0.2 s
-
+    # OpenCV's labelling, renumbered in raster order of each region's first node as
+    # scipy.ndimage.label numbers them (tested): a run need not import scipy for it
     labels = np.zeros(classes.shape, dtype=np.int32)
     count = 0
     for value in (-1, 0, 1):
-        lab, n = ndimage.label(classes == value, structure=_EIGHT)
-        labels[lab > 0] = lab[lab > 0] + count
-        count += n
+        found, lab = cv2.connectedComponents((classes == value).view(np.uint8),
+                                             connectivity=8, ltype=cv2.CV_32S)
+        inside = lab > 0
+        labels[inside] = _in_raster_order(lab, found)[inside] + count
+        count += found - 1
     return labels, count
+
+
+def _in_raster_order(lab: np.ndarray, found: int) -> np.ndarray:
+    """``lab`` (labels 0 .. found - 1, 0 the background) renumbered in order of first pixel."""
+    ids, first = np.unique(lab, return_index=True)
+    first[ids == 0] = -1  # the background keeps 0
+    rank = np.empty(found, dtype=np.int32)
+    rank[ids[np.argsort(first)]] = np.arange(ids.size, dtype=np.int32)
+    return rank[lab]
