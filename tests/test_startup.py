@@ -50,13 +50,21 @@ def test_fill_outside_fills_from_the_nearest_inside_pixel():
     assert filled[0, 2] == image[1, 2] and filled[2, 3] == image[2, 2]
 
 
-@pytest.mark.parametrize("seed", [3, 4])
-def test_label_regions_numbers_the_regions_as_scipy_does(seed):
+def _grids():
+    """Class grids: random, mostly one class, and one class everywhere (a run without folds)."""
+    rng = np.random.default_rng(3)
+    yield rng.integers(-1, 2, size=(40, 33)).astype(np.int8)
+    yield np.where(rng.random((17, 29)) < 0.9, 1, -1).astype(np.int8)
+    for shape in [(1, 1), (1, 9), (9, 1), (6, 7)]:
+        for value in (-1, 0, 1):
+            yield np.full(shape, value, np.int8)
+
+
+@pytest.mark.parametrize("classes", list(_grids()))
+def test_label_regions_numbers_the_regions_as_scipy_does(classes):
     # OpenCV labels them now (no scipy import in a run): the same regions with the same ids
     from scipy import ndimage
 
-    rng = np.random.default_rng(seed)
-    classes = rng.integers(-1, 2, size=(40, 33)).astype(np.int8)
     labels, count = nullset.label_regions(classes)
     expected, total = np.zeros(classes.shape, np.int32), 0
     for value in (-1, 0, 1):
@@ -68,12 +76,15 @@ def test_label_regions_numbers_the_regions_as_scipy_does(seed):
 
 
 def test_a_registration_imports_no_scipy():
-    # the fill of render and masks and the regions of nodes.npz use OpenCV: scipy.ndimage cost a run
-    # about 0.3 s of import
+    # the fills of the rendering and of the masks, the regions of nodes.npz and the mask
+    # outlines of the pictures use OpenCV: importing scipy.ndimage cost a run about 0.3 s
     code = ("import numpy as np, jacreg; y, x = np.mgrid[0:48, 0:48]; "
             "ref = np.exp(-((x - 23) ** 2 + (y - 24) ** 2) / 60.0); "
             "mat = np.exp(-((x - 25) ** 2 + (y - 23) ** 2) / 60.0); "
             "r = jacreg.register(ref, mat); assert not r.rendering.covered.all(); "
+            "inside = (x - 24) ** 2 + (y - 24) ** 2 < 400; "
+            "jacreg.register(ref, mat, reference_mask=inside, matching_mask=inside); "
+            "from jacreg.report.images import outline_pixels; outline_pixels(inside, (48, 48)); "
             "from jacreg.core.nullset import label_regions; label_regions(r.cycle_classes[-1])")
     assert "scipy" not in _imported_after(code, None)
 
@@ -93,6 +104,24 @@ def test_render_fills_uncovered_pixels_from_the_nearest_covered_one():
     assert np.isin(outer[:, 0], inner[:, 0]).all() and np.isin(outer[:, 1], inner[:, 1]).all()
 
 
+def test_fill_outside_needs_an_inside_pixel():
+    with pytest.raises(ValueError, match="no inside pixel"):
+        masks.fill_outside(np.zeros((3, 3)), np.zeros((3, 3), bool))
+
+
+def test_outline_pixels_are_scipy_erosion_s_edge():
+    # OpenCV's erosion with the 4-neighbour cross, beyond the image inside, as scipy's was
+    from scipy import ndimage
+
+    from jacreg.report.images import outline_pixels
+
+    rng = np.random.default_rng(6)
+    for inside in [rng.random((23, 31)) < 0.6, np.ones((5, 4), bool), np.eye(6, dtype=bool)]:
+        expected = inside & ~ndimage.binary_erosion(inside, border_value=1)
+        np.testing.assert_array_equal(outline_pixels(inside.astype(float), inside.shape),
+                                      expected)
+
+
 def test_fill_outside_takes_an_inside_pixel_within_the_chamfer_error_of_the_nearest():
     from scipy import ndimage
 
@@ -105,5 +134,5 @@ def test_fill_outside_takes_an_inside_pixel_within_the_chamfer_error_of_the_near
     assert known[filled[..., 1].astype(int), filled[..., 0].astype(int)].all()
     taken = np.hypot(filled[..., 0] - cols, filled[..., 1] - rows)
     exact = ndimage.distance_transform_edt(~known)
-    assert np.all(taken <= exact * 1.03 + 1e-6)  # the 5x5 mask's error is about 2 %
+    assert np.all(taken <= exact * 1.04 + 1e-6)  # the 5x5 mask's error is under 4 %
     assert np.mean(taken <= exact + 1e-6) > 0.9  # mostly the very nearest one

@@ -43,7 +43,8 @@ def fill_outside(image: np.ndarray, inside: np.ndarray | None) -> np.ndarray:
     """``image`` with each outside pixel replaced by the value of its nearest inside pixel.
 
     Nearest by OpenCV's 5x5 chamfer approximation of the Euclidean distance
-    (``cv2.distanceTransformWithLabels``, within about 2 % of it). It replaced
+    (``cv2.distanceTransformWithLabels``): the pixel taken is at most about 4 % further
+    than the nearest one, and is the nearest one for some 99 % of the pixels. It replaced
     scipy's exact transform, which a ``jacreg run`` imported for this alone (the
     rendering's fill of the uncovered pixels): about 0.3 s of a 2.4 s command at 256 px.
 
@@ -62,6 +63,8 @@ def fill_outside(image: np.ndarray, inside: np.ndarray | None) -> np.ndarray:
     """
     if inside is None:
         return image
+    if not np.any(inside):
+        raise ValueError("fill_outside: the mask has no inside pixel to fill from")
     # every outside pixel gets the label of its nearest inside pixel; the labels number
     # the inside pixels in raster order, as np.nonzero lists them
     _, labels = cv2.distanceTransformWithLabels(

@@ -45,6 +45,8 @@ def joint_histogram(a: np.ndarray, b: np.ndarray, bins: int) -> np.ndarray:
     2048 px its calls were 1.1 of the 2.7 s that a run's two metric passes took.
     The bins here are numpy's own (:func:`unit_bins`), so the counts are the same.
     """
+    if np.size(a) != np.size(b):
+        raise ValueError(f"joint_histogram: {np.size(a)} values against {np.size(b)}")
     first, second = unit_bins(a, bins), unit_bins(b, bins)
     flat = first * bins
     flat += second

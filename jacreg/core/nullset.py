@@ -131,9 +131,14 @@ def label_regions(classes: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def _in_raster_order(lab: np.ndarray, found: int) -> np.ndarray:
-    """``lab`` (labels 0 .. found - 1, 0 the background) renumbered in order of first pixel."""
+    """``lab`` (labels 0 .. found - 1, 0 the background) renumbered in order of first pixel.
+
+    The background keeps 0, also where there is none (one class on every node: the mesh
+    of a run without folds).
+    """
     ids, first = np.unique(lab, return_index=True)
-    first[ids == 0] = -1  # the background keeps 0
-    rank = np.empty(found, dtype=np.int32)
-    rank[ids[np.argsort(first)]] = np.arange(ids.size, dtype=np.int32)
+    regions = ids > 0
+    rank = np.zeros(found, dtype=np.int32)
+    rank[ids[regions][np.argsort(first[regions])]] = np.arange(1, np.count_nonzero(regions) + 1,
+                                                               dtype=np.int32)
     return rank[lab]

@@ -243,13 +243,14 @@ def draw_outline(ax, mask: np.ndarray) -> None:
 
 def outline_pixels(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """The pixels of a ``shape`` raster on the edge of ``mask`` (inside, next to outside)."""
-    from scipy import ndimage
-
     inside = (display_image(mask) >= 0.5).astype(np.uint8)
     if inside.shape != tuple(shape):
         inside = cv2.resize(inside, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
-    inside = inside.astype(bool)
-    return inside & ~ndimage.binary_erosion(inside, border_value=1)
+    # an inside pixel with a 4-neighbour outside; beyond the image counts as inside (as
+    # scipy.ndimage.binary_erosion with border_value=1, which a run no longer imports)
+    core = cv2.erode(inside, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)),
+                     borderType=cv2.BORDER_CONSTANT, borderValue=1)
+    return inside.astype(bool) & ~core.astype(bool)
 
 
 def plot_difference(path: Path, difference: np.ndarray, vmax: float, title: str,
