@@ -106,7 +106,8 @@ PHASE_SIDE = 256
 #: 512 the pre-alignment of the 512 / 1024 / 2048 px scaling pairs took 0.11 / 0.12 / 0.20 s
 #: instead of 0.19-0.26 / 0.27 / 0.50 s, and their registrations' EPE ratio went
 #: 0.0049 -> 0.0050, 0.0046 -> 0.0047 and stayed 0.0056. Images up to 256 px are unchanged;
-#: one of 257-511 px now ends on its half-size level (a 300 px image on 150 px).
+#: one of 257-511 px now ends on its half-size level (a 300 px image on 150 px): on the 300
+#: and 384 px scaling pairs 0.17 / 0.27 s -> 0.08 / 0.15 s, EPE ratio 0.0083 both, 0.0126 -> 0.0121.
 ECC_FINEST_SIDE = 256
 #: Rotation step (degrees) of the starts of ``method="multistart"``.
 START_STEP = 30
