@@ -656,8 +656,10 @@ SCALING_MEMORY_CAP = 2
 #: Rounds of the scaling runs up to :data:`SCALING_REPEAT_UP_TO` px (each round runs every
 #: method once, in turn) and of the whole commands; the tables give each one's median. On
 #: this 2-core machine one run's time varies by 10-30 % with the load (the 256 px command
-#: took 2.1-3.6 s in six rounds), more than the margins these targets are decided by.
-TIMING_ROUNDS = 3
+#: took 2.1-3.6 s in six rounds), more than the margins these targets are decided by; with
+#: 3 rounds three bench runs of the same registrations put jacreg at 0.94-1.15x demons at
+#: 256 px, so 5 (about 40 s more).
+TIMING_ROUNDS = 5
 SCALING_REPEAT_UP_TO = 512
 
 
