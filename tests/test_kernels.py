@@ -314,6 +314,7 @@ def test_level_choice_scales_with_the_image():
     assert {level_factor(b, (2048, 2048), off) for b in schedule} == {1}
 
 
+@pytest.mark.slow  # a fresh process or a sweep: kept out of make test-fast
 def test_the_library_leaves_numbas_threading_layer_and_the_cli_chooses_it(monkeypatch, tmp_path):
     """Importing the kernels changes nothing process-wide; ``jacreg`` sets the layer first."""
     import os

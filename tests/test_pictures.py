@@ -308,6 +308,7 @@ def test_estimate_grows_with_the_pixels_and_warns_once_for_a_large_pair():
     assert len(caught) == 1
 
 
+@pytest.mark.slow  # a fresh process or a sweep: kept out of make test-fast
 def test_importing_jacreg_leaves_the_pyplot_backend_alone():
     code = ("import sys, jacreg, jacreg.run, jacreg.report.montage, jacreg.report.csp, "
             "jacreg.sweep; print('matplotlib.pyplot' in sys.modules)")

@@ -75,6 +75,7 @@ def test_label_regions_numbers_the_regions_as_scipy_does(classes):
     assert count == total == nullset.count_regions(classes)
 
 
+@pytest.mark.slow  # a fresh process or a sweep: kept out of make test-fast
 def test_a_registration_imports_no_scipy():
     # the fills of the rendering and of the masks, the regions of nodes.npz and the mask
     # outlines of the pictures use OpenCV: importing scipy.ndimage cost a run about 0.3 s

@@ -24,6 +24,8 @@ TINY = {
     "preprocess": {"blur": {"count": 4}},
     "multiscale": {"enabled": False},
     "stop": {"max_iterations": 20},
+    # the basic pictures (grid.png among them) are all the sweep's montages read
+    "output": {"pictures": "basic"},
 }
 GRID = {"mode": ["global", "local-rigid"], "optimize.step": [0.5, 0.25]}
 IDS = ["mode-global_step-0.5", "mode-global_step-0.25",
@@ -302,6 +304,7 @@ def test_callback_counts_every_grid_point_and_the_failures(tmp_path, monkeypatch
     assert capsys.readouterr().out == ""  # the library prints nothing
 
 
+@pytest.mark.slow  # a fresh process or a sweep: kept out of make test-fast
 def test_diverged_points_are_one_line_and_a_summary_column(tmp_path, monkeypatch):
     # every run counts as diverged: its own warning stays out of the sweep's stderr
     monkeypatch.setattr("jacreg.result.DIVERGED_MI", -10.0)
