@@ -152,9 +152,8 @@ def _log_choices(log: logging.Logger, result: Registration) -> None:
         log.info("similarity auto: %s%s; ran with %s", contrast, figure, "; ".join(changes))
     mapped = (" (estimated on the matching image mapped to the reference's contrast)"
               if result.prealign_contrast_mapped else "")
-    if given.prealign == "auto" and result.prealign_kept is not None:
-        log.info("prealign auto: kept %s%s", result.prealign_kept, mapped)
-    elif mapped:  # an explicit model, estimated on the mapped image
+    # what auto kept, and an explicit model too when it was estimated on the mapped image
+    if result.prealign_kept is not None and (given.prealign == "auto" or mapped):
         log.info("prealign %s: kept %s%s", given.prealign, result.prealign_kept, mapped)
 
 

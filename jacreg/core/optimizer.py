@@ -362,8 +362,9 @@ def median_of(values: np.ndarray) -> float:
     if np.isnan(flat).any():  # NaN sorts last: NumPy's median is then NaN
         return float("nan")
     half = flat.size // 2
-    if flat.size - np.count_nonzero(flat) >= ZERO_BLOCK_SHARE * flat.size:
-        lower, upper = _middle_pair(flat, half)
+    nonzero = int(np.count_nonzero(flat))
+    if flat.size - nonzero >= ZERO_BLOCK_SHARE * flat.size:
+        lower, upper = _middle_pair(flat, half, nonzero)
     else:
         part = np.partition(flat, half)
         upper = part[half]
@@ -373,11 +374,12 @@ def median_of(values: np.ndarray) -> float:
     return float(np.mean(np.array([lower, upper], dtype=flat.dtype)))
 
 
-def _middle_pair(flat: np.ndarray, rank: int) -> tuple:
+def _middle_pair(flat: np.ndarray, rank: int, nonzero: int) -> tuple:
     """The ``rank - 1``-th and ``rank``-th smallest of ``flat`` (1-D, no NaN; rank 0: twice).
 
     Sorted, ``flat`` is its negatives, then its zeros, then its positives: a rank
     in the middle block is 0, one on either side is partitioned out of that side.
+    ``nonzero`` is the count of nonzero values (the caller has it).
     """
     zero = flat.dtype.type(0)
     if rank == 0:
@@ -385,7 +387,7 @@ def _middle_pair(flat: np.ndarray, rank: int) -> tuple:
         return smallest, smallest
     negative = flat < 0
     below = int(np.count_nonzero(negative))
-    zeros = flat.size - below - int(np.count_nonzero(flat > 0))
+    zeros = flat.size - nonzero
     if rank < below:  # both among the negatives (rank - 1 >= 0)
         part = np.partition(flat[negative], rank)
         return part[:rank].max(), part[rank]
